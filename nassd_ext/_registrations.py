@@ -1,0 +1,139 @@
+"""Fake (meta) kernels and autograd formulas of the nassd ops, registered from Python.
+
+The forward and backward kernels are C++/CUDA dispatcher ops; here each forward op is tied to its
+backward op (``torch.library.register_autograd``) and every op gets a fake kernel so that
+``torch.compile`` and ``torch.library.opcheck`` can trace it without running it.
+"""
+from __future__ import annotations
+
+import torch
+
+_ops = torch.ops.nassd
+
+
+# --- plane_sweep_volume --------------------------------------------------------------------------
+@torch.library.register_fake("nassd::plane_sweep_volume")
+def _(ref, src, K_ref, K_src, src_T_ref, depths, mode="concat", groups=1):
+    B, C, H, W = ref.shape
+    channels = {"concat": 2 * C, "warp": C, "correlation": groups}[mode]
+    return ref.new_empty((B, channels, depths.shape[1], H, W))
+
+
+@torch.library.register_fake("nassd::_plane_sweep_volume_backward")
+def _(grad, ref, src, K_ref, K_src, src_T_ref, depths, mode, groups):
+    return torch.empty_like(ref), torch.empty_like(src)
+
+
+def _plane_sweep_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs[:6])
+    ctx.mode, ctx.groups = inputs[6], inputs[7]
+
+
+def _plane_sweep_backward(ctx, grad):
+    # No gradient to K_ref, K_src, src_T_ref or depths (documented in the schema and wrapper).
+    grad_ref, grad_src = _ops._plane_sweep_volume_backward(
+        grad.contiguous(), *ctx.saved_tensors, ctx.mode, ctx.groups)
+    return grad_ref, grad_src, None, None, None, None, None, None
+
+
+torch.library.register_autograd("nassd::plane_sweep_volume", _plane_sweep_backward,
+                                setup_context=_plane_sweep_setup)
+
+
+# --- normalized_slice_sum ------------------------------------------------------------------------
+@torch.library.register_fake("nassd::normalized_slice_sum")
+def _(x, eps=1e-12):
+    B, S, C, H, W = x.shape
+    return x.new_empty((B, C, H, W))
+
+
+@torch.library.register_fake("nassd::_normalized_slice_sum_backward")
+def _(grad, x, eps):
+    return torch.empty_like(x)
+
+
+def _nss_setup(ctx, inputs, output):
+    ctx.save_for_backward(inputs[0])
+    ctx.eps = inputs[1]
+
+
+def _nss_backward(ctx, grad):
+    (x,) = ctx.saved_tensors
+    return _ops._normalized_slice_sum_backward(grad.contiguous(), x, ctx.eps), None
+
+
+torch.library.register_autograd("nassd::normalized_slice_sum", _nss_backward,
+                                setup_context=_nss_setup)
+
+
+# --- slice_net -----------------------------------------------------------------------------------
+@torch.library.register_fake("nassd::slice_net")
+def _(volume, weights, dilations, shared=None, negative_slope=0.1, reduce="sum", chunk=0):
+    B, _, S, H, W = volume.shape
+    cout = weights[-1].shape[0]
+    if reduce == "none":
+        return volume.new_empty((B, cout, S, H, W))
+    return volume.new_empty((B, cout, H, W))
+
+
+@torch.library.register_fake("nassd::_slice_net_backward")
+def _(grad, volume, weights, dilations, shared, negative_slope, reduce, chunk):
+    grad_shared = torch.empty_like(shared) if shared is not None else volume.new_empty((0,))
+    return torch.empty_like(volume), [torch.empty_like(w) for w in weights], grad_shared
+
+
+def _slice_net_setup(ctx, inputs, output):
+    volume, weights, dilations, shared, negative_slope, reduce, chunk = inputs
+    ctx.num_weights = len(weights)
+    ctx.has_shared = shared is not None
+    ctx.save_for_backward(volume, *weights, *([shared] if shared is not None else []))
+    ctx.args = (list(dilations), negative_slope, reduce, chunk)
+
+
+def _slice_net_backward(ctx, grad):
+    saved = ctx.saved_tensors
+    volume, weights = saved[0], list(saved[1:1 + ctx.num_weights])
+    shared = saved[-1] if ctx.has_shared else None
+    dilations, negative_slope, reduce, chunk = ctx.args
+    grad_volume, grad_weights, grad_shared = _ops._slice_net_backward(
+        grad.contiguous(), volume, weights, dilations, shared, negative_slope, reduce, chunk)
+    return (grad_volume, list(grad_weights), None, grad_shared if ctx.has_shared else None,
+            None, None, None)
+
+
+torch.library.register_autograd("nassd::slice_net", _slice_net_backward,
+                                setup_context=_slice_net_setup)
+
+
+# --- depth_normal_consistency --------------------------------------------------------------------
+@torch.library.register_fake("nassd::depth_normal_consistency")
+def _(depth, normal, K, mask=None, beta=1.0, scale=100.0, eps=1e-3, reduction="mean"):
+    if reduction == "none":
+        B, _, H, W = depth.shape
+        return depth.new_empty((B, 2, H, W))
+    return depth.new_empty(())
+
+
+@torch.library.register_fake("nassd::_depth_normal_consistency_backward")
+def _(grad, depth, normal, K, mask, beta, scale, eps, reduction):
+    return torch.empty_like(depth), torch.empty_like(normal)
+
+
+def _consistency_setup(ctx, inputs, output):
+    depth, normal, K, mask, beta, scale, eps, reduction = inputs
+    ctx.has_mask = mask is not None
+    ctx.save_for_backward(depth, normal, K, *([mask] if mask is not None else []))
+    ctx.args = (beta, scale, eps, reduction)
+
+
+def _consistency_backward(ctx, grad):
+    saved = ctx.saved_tensors
+    depth, normal, K = saved[:3]
+    mask = saved[3] if ctx.has_mask else None
+    grad_depth, grad_normal = _ops._depth_normal_consistency_backward(
+        grad.contiguous(), depth, normal, K, mask, *ctx.args)
+    return grad_depth, grad_normal, None, None, None, None, None, None
+
+
+torch.library.register_autograd("nassd::depth_normal_consistency", _consistency_backward,
+                                setup_context=_consistency_setup)

@@ -1,0 +1,53 @@
+"""Normal maps on disk in the format of the NAS release.
+
+NAS stores ``new_normals/<scene>/<NNNN>_normal.npy`` next to the scene folders: a (H, W, 3)
+float16 array of ``(n + 1) / 2``, with no promise about the sign of n. Decoding maps it to
+DESIGN.md §2: ``n = 2 x - 1``, renormalised, and negated where ``n · ray > 0`` (ray = K^-1 (u, v, 1)
+is the viewing ray) so that every normal faces the camera. Entries whose decoded length is far
+from 1 (e.g. a stored 0, which decodes to (-1, -1, -1)) and the encoding of a zero normal
+(0.5, 0.5, 0.5) both decode to 0, "no normal".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .geometry import pixel_grid
+from .io import PathLike, read_npy
+
+
+def nas_normal_path(scene_dir: PathLike, frame: str) -> Path:
+    """``<root>/new_normals/<scene>/<frame>_normal.npy`` for ``scene_dir = <root>/<scene>``."""
+    scene_dir = Path(scene_dir)
+    return scene_dir.parent / "new_normals" / scene_dir.name / f"{frame}_normal.npy"
+
+
+def write_nas_normal(path: PathLike, normal: torch.Tensor) -> None:
+    """Write a (3, H, W) normal map (zeros for "no normal") as NAS's (H, W, 3) float16 (n+1)/2."""
+    if normal.dim() != 3 or normal.shape[0] != 3:
+        raise ValueError(f"{path}: normal must be (3, H, W), got {tuple(normal.shape)}")
+    encoded = ((normal.permute(1, 2, 0).cpu().numpy() + 1.0) / 2.0).astype(np.float16)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, encoded)
+
+
+def read_nas_normal(path: PathLike, K: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Read a NAS normal file as a (3, H, W) float32 map facing the camera, 0 where unknown.
+
+    Args:
+        path: the ``_normal.npy`` file.
+        K: (3, 3) intrinsics of the view (for the viewing rays).
+        size: the expected (H, W); a file of another shape is an error.
+    """
+    encoded = read_npy(path, ndim=3)
+    if encoded.shape != (*size, 3):
+        raise ValueError(f"{path}: expected a normal map of shape {(*size, 3)}, got {encoded.shape}")
+    normal = torch.from_numpy(encoded.astype(np.float32)).permute(2, 0, 1) * 2.0 - 1.0
+    length = normal.norm(dim=0, keepdim=True)
+    known = torch.isfinite(length) & ((length - 1.0).abs() < 0.1)
+    normal = torch.where(known, normal / length.clamp(min=1e-6), torch.zeros_like(normal))
+    rays = torch.linalg.solve(K.float(), pixel_grid(*size).reshape(3, -1)).reshape(3, *size)
+    return torch.where((normal * rays).sum(0, keepdim=True) > 0, -normal, normal)

@@ -1,0 +1,34 @@
+"""Shared test settings: devices, dtypes and tolerances.
+
+CPU tests always run; CUDA parameters are skipped without a GPU and run on one. A missing
+extension is an error, not a skip: the tests exist to check the kernels.
+"""
+import pytest
+import torch
+
+HAS_CUDA = torch.cuda.is_available()
+cuda = pytest.mark.skipif(not HAS_CUDA, reason="needs a CUDA device")
+
+DEVICES = ["cpu", pytest.param("cuda", marks=[cuda, pytest.mark.cuda])]
+
+# Absolute/relative tolerances for kernel-vs-reference comparisons, per dtype. Half precision
+# stores the output in 10 mantissa bits (bfloat16: 7), so its tolerance follows the output's
+# resolution; the kernels accumulate in float32.
+TOL = {
+    torch.float64: dict(atol=1e-10, rtol=1e-9),
+    torch.float32: dict(atol=1e-4, rtol=1e-4),
+    torch.float16: dict(atol=2e-2, rtol=1e-2),
+    torch.bfloat16: dict(atol=1e-1, rtol=5e-2),
+}
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+def noncontiguous(x: torch.Tensor) -> torch.Tensor:
+    """The same values as x in a non-contiguous view (last dim doubled, then strided)."""
+    y = torch.empty(*x.shape[:-1], 2 * x.shape[-1], dtype=x.dtype, device=x.device)
+    y[..., ::2] = x
+    return y[..., ::2]

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Developer build: compiles nassd_ext/_C in build/dev and copies it next to the Python sources,
+# so `PYTHONPATH=.:python` runs the working tree without an install. Uses the python on PATH
+# (or $PYTHON). Users install with `pip install --no-build-isolation .` instead.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+BUILD=${BUILD_DIR:-build/dev}
+cmake -S . -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE="$(command -v "$PY")" \
+  ${NASSD_CMAKE_ARGS:-} >"$BUILD.configure.log" 2>&1 || { cat "$BUILD.configure.log"; exit 1; }
+cmake --build "$BUILD" -j "${JOBS:-2}"
+cp "$BUILD"/_C*.so nassd_ext/
+echo "built $(ls nassd_ext/_C*.so)"
