@@ -65,12 +65,17 @@ struct Sample {
     return true;
   }
 
-  // r = (rx, ry, 1) and d = n.r at (v,u); false where the surface is seen edge-on
-  // (|n.r| < eps |n| |r|) or n.r = 0 (n = 0 among them).
-  bool facing(int64_t v, int64_t u, T nx, T ny, T nz, T& rx, T& ry, T& d) const {
+  // r = (rx, ry, 1) = K^-1 (u, v, 1) and d = n.r at (v,u).
+  void ray(int64_t v, int64_t u, T nx, T ny, T nz, T& rx, T& ry, T& d) const {
     rx = (static_cast<T>(u) - cx) / fx;
     ry = (static_cast<T>(v) - cy) / fy;
     d = nx * rx + ny * ry + nz;
+  }
+
+  // ray(), and false where the surface is seen edge-on (|n.r| < eps |n| |r|) or n.r = 0 (n = 0
+  // among them).
+  bool facing(int64_t v, int64_t u, T nx, T ny, T nz, T& rx, T& ry, T& d) const {
+    ray(v, u, nx, ny, nz, rx, ry, d);
     const T n_len = std::sqrt(nx * nx + ny * ny + nz * nz);
     const T r_len = std::sqrt(rx * rx + ry * ry + T(1));
     return std::abs(d) >= eps * n_len * r_len && d != T(0);
@@ -220,8 +225,8 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
                 "_depth_normal_consistency_backward: grad must be a scalar for reduction '",
                 std::string(reduction_in), "', got ", grad_in.sizes());
   }
-  at::Tensor grad_depth = at::zeros_like(in.depth);
-  at::Tensor grad_normal = at::zeros_like(in.normal);
+  at::Tensor grad_depth = at::empty_like(in.depth);
+  at::Tensor grad_normal = at::empty_like(in.normal);
   if (grad_depth.numel() == 0) return {grad_depth, grad_normal};
   const at::Tensor grad_map =
       reduction == kReduceNone ? grad_in.to(in.depth.scalar_type()).contiguous() : at::Tensor();
@@ -272,15 +277,14 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
       for (int64_t row = begin; row < end; ++row) {
         const int64_t b = row / H, v = row % H;
         const auto s = sample<scalar_t, T>(in, b, scale, eps);
-        // Rows v-1, v, v+1 of res around pixel column u are at [u], [u+1], [u+2] of these.
-        const T* ru = res.data() + (b * 2 * Hp + v) * Wp;
-        const T* rv = ru + Hp * Wp;
-        const T* ru0 = ru;
-        const T* ru1 = ru + Wp;
-        const T* ru2 = ru + 2 * Wp;
-        const T* rv0 = rv;
-        const T* rv2 = rv + 2 * Wp;
-        const T* rv1 = rv + Wp;
+        // Image rows v-1, v, v+1 of res_u and res_v (padded rows v, v+1, v+2); columns u-1, u,
+        // u+1 of the image are [u], [u+1], [u+2] of these.
+        const T* ru0 = res.data() + (b * 2 * Hp + v) * Wp;
+        const T* ru1 = ru0 + Wp;
+        const T* ru2 = ru0 + 2 * Wp;
+        const T* rv0 = ru0 + Hp * Wp;
+        const T* rv1 = rv0 + Wp;
+        const T* rv2 = rv0 + 2 * Wp;
         scalar_t* gz = gzp + (b * H + v) * W;
         scalar_t* gnx = gnp + (b * 3 * H + v) * W;
         scalar_t* gny = gnx + H * W;
@@ -297,7 +301,7 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
             const T nx = s.normal(0, v, u), ny = s.normal(1, v, u), nz = s.normal(2, v, u);
             const T Zp = s.depth(v, u);
             T rx, ry, d;
-            s.facing(v, u, nx, ny, nz, rx, ry, d);
+            s.ray(v, u, nx, ny, nz, rx, ry, d);
             // est2_u = -n_x Z / (f_x d), est2_v = -n_y Z / (f_y d), d = n.r:
             //   d est2_u/dZ = -n_x / (f_x d),  d est2_u/dn = -Z/(f_x d) e_x + n_x Z / (f_x d^2) r.
             const T wu = res_u / (s.fx * d), wv = res_v / (s.fy * d);
@@ -307,6 +311,8 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
             gnx[u] = static_cast<scalar_t>(factor_t * (wu * Zp - az * rx));
             gny[u] = static_cast<scalar_t>(factor_t * (wv * Zp - az * ry));
             gnz[u] = static_cast<scalar_t>(factor_t * (-az));
+          } else {
+            gnx[u] = gny[u] = gnz[u] = scalar_t(0);
           }
           gz[u] = static_cast<scalar_t>(factor_t * g);
         }
