@@ -1,0 +1,90 @@
+"""Timing, memory and table helpers shared by the op benchmarks in bench/.
+
+CPU: median of time.perf_counter over the iterations after warm-up. CUDA: median of
+torch.cuda.Event timings after warm-up, and the peak memory allocated above what was allocated
+before the run (the inputs).
+"""
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from typing import Callable, Dict, List, Optional, Sequence
+
+import torch
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16,
+          "bfloat16": torch.bfloat16}
+
+COLUMNS = ["op", "size", "dtype", "pass", "kernel_ms", "reference_ms", "ratio"]
+CUDA_COLUMNS = ["peak_mb", "reference_peak_mb"]
+
+
+def time_ms(fn: Callable[[], None], device: torch.device, warmup: int, iters: int) -> float:
+    """Median milliseconds of fn over iters runs after warmup runs."""
+    for _ in range(warmup):
+        fn()
+    times: List[float] = []
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        for _ in range(iters):
+            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            stop.record()
+            stop.synchronize()
+            times.append(start.elapsed_time(stop))
+    else:
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            fn()
+            times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def peak_mb(fn: Callable[[], None], device: torch.device) -> Optional[float]:
+    """Peak CUDA memory of one run of fn above what was allocated before it, in MiB (None on CPU)."""
+    if device.type != "cuda":
+        return None
+    torch.cuda.synchronize(device)
+    base = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    torch.cuda.synchronize(device)
+    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+
+
+def measure(op: str, size: str, dtype: torch.dtype, pass_name: str, kernel: Callable[[], None],
+            ref: Callable[[], None], device: torch.device, warmup: int, iters: int) -> Dict:
+    """One benchmark row: kernel and reference timed in the same run; ratio = reference / kernel."""
+    kernel_ms = time_ms(kernel, device, warmup, iters)
+    reference_ms = time_ms(ref, device, warmup, iters)
+    return {"op": op, "size": size, "dtype": str(dtype).replace("torch.", ""), "pass": pass_name,
+            "kernel_ms": kernel_ms, "reference_ms": reference_ms,
+            "ratio": reference_ms / kernel_ms, "peak_mb": peak_mb(kernel, device),
+            "reference_peak_mb": peak_mb(ref, device)}
+
+
+def device_name(device) -> str:
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+
+
+def format_rows(rows: Sequence[Dict]) -> str:
+    head = COLUMNS + (CUDA_COLUMNS if any(r["peak_mb"] is not None for r in rows) else [])
+
+    def cell(v):
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    table = [head] + [[cell(r[h]) for h in head] for r in rows]
+    widths = [max(len(line[i]) for line in table) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in table)
+
+
+def parse_size(text: str, dims: int, layout: str) -> tuple:
+    size = tuple(int(v) for v in text.lower().split("x"))
+    if len(size) != dims:
+        raise ValueError(f"size must be {layout}, got {text!r}")
+    return size
