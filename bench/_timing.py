@@ -88,3 +88,23 @@ def parse_size(text: str, dims: int, layout: str) -> tuple:
     if len(size) != dims:
         raise ValueError(f"size must be {layout}, got {text!r}")
     return size
+
+
+def copy_bandwidth_gbs(device: torch.device, mbytes: int = 1024) -> float:
+    """Copy bandwidth of the device, measured now: bytes read + written per second, in GB/s."""
+    a = torch.empty(mbytes * 2**20 // 4, dtype=torch.float32, device=device)
+    b = torch.empty_like(a)
+    ms = time_ms(lambda: b.copy_(a), device, warmup=3, iters=10)
+    return 2 * a.numel() * 4 / (ms * 1e-3) / 1e9
+
+
+def git_commit() -> str:
+    """Short hash of the checkout the benchmark runs from ("unknown" outside git)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=False, cwd=__file__.rsplit("/", 1)[0])
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"

@@ -7,6 +7,7 @@ value checks, such as a finite pose, that the kernels do not make).
 """
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import torch
@@ -131,7 +132,7 @@ def slice_net(volume, weights, dilations, shared, reduce) -> None:
         cin = w.shape[0]
 
 
-def depth_normal_consistency(depth, normal, K, mask, reduction) -> None:
+def depth_normal_consistency(depth, normal, K, mask, reduction, beta=1.0, scale=1.0, eps=0.0) -> None:
     tensor("depth", depth, (4,), "(B,1,H,W) depth")
     if depth.shape[1] != 1:
         raise ValueError(f"depth must be (B,1,H,W), got shape {tuple(depth.shape)}")
@@ -149,3 +150,9 @@ def depth_normal_consistency(depth, normal, K, mask, reduction) -> None:
         if tuple(mask.shape) != (B, 1, H, W):
             raise ValueError(f"mask must be (B,1,H,W) = {(B, 1, H, W)}, got shape {tuple(mask.shape)}")
     choice("reduction", reduction, ("mean", "sum", "none"))
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta must be finite and >= 0, got {beta}")
+    if not math.isfinite(scale):
+        raise ValueError(f"scale must be finite, got {scale}")
+    if not (math.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps must be finite and >= 0, got {eps}")

@@ -131,7 +131,7 @@ def depth_normal_consistency(depth: torch.Tensor, normal: torch.Tensor, K: torch
 
     Gradients flow to ``depth`` and ``normal``; ``K`` and ``mask`` receive none.
     """
-    _checks.depth_normal_consistency(depth, normal, K, mask, reduction)
+    _checks.depth_normal_consistency(depth, normal, K, mask, reduction, beta, scale, eps)
     require()
     return torch.ops.nassd.depth_normal_consistency(depth, normal, K, mask, float(beta),
                                                     float(scale), float(eps), reduction)

@@ -139,7 +139,7 @@ def depth_normal_consistency(depth: torch.Tensor, normal: torch.Tensor, K: torch
                              scale: float = 100.0, eps: float = 1e-3,
                              reduction: str = "mean") -> torch.Tensor:
     """The paper's consistency loss L_c; see :func:`nassd_ext.depth_normal_consistency`."""
-    _checks.depth_normal_consistency(depth, normal, K, mask, reduction)
+    _checks.depth_normal_consistency(depth, normal, K, mask, reduction, beta, scale, eps)
     B, _, H, W = depth.shape
     dtype = _opmath(depth.dtype)
     Z, n = depth.to(dtype), normal.to(dtype)
