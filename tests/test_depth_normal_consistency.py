@@ -307,8 +307,10 @@ class TestDepthNormalConsistency:
         bad_K[1, 0, 2] = float("nan")
         with pytest.raises(ValueError, match="K has non-finite"):
             f(depth, normal, bad_K)
-        with pytest.raises(RuntimeError, match="beta"):
+        with pytest.raises(ValueError, match="beta"):
             f(depth, normal, K, beta=-1.0)
+        with pytest.raises(ValueError, match="eps"):
+            f(depth, normal, K, eps=float("nan"))
         # The kernels' own guards, for direct dispatcher calls.
         with pytest.raises(RuntimeError, match="reduction"):
             torch.ops.nassd.depth_normal_consistency(depth, normal, K, None, 1.0, 1.0, 1e-3, "max")
