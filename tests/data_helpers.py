@@ -44,3 +44,25 @@ def angle_degrees(n1: torch.Tensor, n2: torch.Tensor) -> torch.Tensor:
     """Per-pixel angle in degrees between two (3, ...) normal maps."""
     cosine = (n1 * n2).sum(0) / (n1.norm(dim=0) * n2.norm(dim=0)).clamp(min=1e-12)
     return torch.rad2deg(torch.acos(cosine.clamp(-1, 1)))
+
+
+def smooth_interior(depth: torch.Tensor, normal: torch.Tensor, window: int = 7,
+                    max_angle: float = 15.0) -> torch.Tensor:
+    """(H, W) mask of pixels away from edges: the whole window lies in the image, has valid depth
+    within 5 % of the centre's, and ground-truth normals within ``max_angle`` of the centre's."""
+    r = window // 2
+    z = depth[0]
+    height, width = z.shape
+    mask = torch.zeros(height, width, dtype=torch.bool)
+    inner = (slice(r, height - r), slice(r, width - r))
+    ok = torch.ones(height - 2 * r, width - 2 * r, dtype=torch.bool)
+    centre_z, centre_n = z[inner], normal[:, inner[0], inner[1]]
+    cos_limit = torch.cos(torch.deg2rad(torch.tensor(max_angle)))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            zn = z[r + dy:height - r + dy, r + dx:width - r + dx]
+            nn = normal[:, r + dy:height - r + dy, r + dx:width - r + dx]
+            ok &= (zn > 0) & ((zn - centre_z).abs() < 0.05 * centre_z)
+            ok &= (nn * centre_n).sum(0) > cos_limit
+    mask[inner] = ok & (centre_z > 0)
+    return mask

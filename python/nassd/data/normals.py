@@ -64,28 +64,27 @@ def _fit_planes(points, depth, valid, window, rel_threshold, min_points):
     depth_pad = torch.nn.functional.pad(depth, pad)
     valid_pad = torch.nn.functional.pad(valid, pad)
 
-    # Moments of the neighbours relative to the centre point (small numbers: no cancellation).
+    # Moments of the neighbours relative to the centre point (small numbers: no cancellation):
+    # count, sum of d, and the upper triangle (rows I, columns J) of the sum of d d^T.
+    I = torch.tensor([0, 0, 0, 1, 1, 2], device=points.device)
+    J = torch.tensor([0, 1, 2, 1, 2, 2], device=points.device)
     count = torch.zeros_like(depth)
-    first = torch.zeros_like(points)                                   # sum of d
-    second = points.new_zeros(points.shape[0], 6, height, width)       # sum of d d^T (upper)
-    upper = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-    limit = rel_threshold * depth
+    first = torch.zeros_like(points)
+    second = points.new_zeros(points.shape[0], 6, height, width)
+    lower, upper = depth * (1 - rel_threshold), depth * (1 + rel_threshold)
     for dy in range(window):
         for dx in range(window):
             z = depth_pad[..., dy:dy + height, dx:dx + width]
-            use = valid_pad[..., dy:dy + height, dx:dx + width] & ((z - depth).abs() < limit)
+            use = valid_pad[..., dy:dy + height, dx:dx + width] & (z > lower) & (z < upper)
             use = use.to(points.dtype)
             d = (points_pad[..., dy:dy + height, dx:dx + width] - points) * use
             count += use
             first += d
-            for k, (i, j) in enumerate(upper):
-                second[:, k] += d[:, i] * d[:, j]
+            second.addcmul_(d[:, I], d[:, J])
 
     n = count.clamp(min=1)
     mean = first / n
-    cov = second / n
-    for k, (i, j) in enumerate(upper):
-        cov[:, k] -= mean[:, i] * mean[:, j]
+    cov = second / n - mean[:, I] * mean[:, J]
     c = cov.permute(0, 2, 3, 1)
     matrix = torch.stack([c[..., 0], c[..., 1], c[..., 2],
                           c[..., 1], c[..., 3], c[..., 4],

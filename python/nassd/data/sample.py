@@ -29,7 +29,7 @@ def load_image(path: PathLike, size: tuple[int, int] | None = None) -> torch.Ten
     """Read an image as a (3, H, W) float32 tensor in [0, 1], resized to ``size`` = (H, W) if given."""
     image = read_rgb(path)
     if size is not None and image.shape[:2] != tuple(size):
-        image = np.asarray(Image.fromarray(image).resize((size[1], size[0]), Image.BILINEAR))
+        image = np.array(Image.fromarray(image).resize((size[1], size[0]), Image.BILINEAR))
     return torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0)
 
 
@@ -55,7 +55,8 @@ def check_sample(sample: dict) -> None:
     """Raise ``ValueError`` naming the first key whose shape breaks the layout above."""
     height, width = sample["ref_image"].shape[-2:]
     if sample["src_images"].dim() != 4:
-        raise ValueError(f"sample['src_images'] must be (S, 3, H, W), got {tuple(sample['src_images'].shape)}")
+        shape = tuple(sample["src_images"].shape)
+        raise ValueError(f"sample['src_images'] must be (S, 3, H, W), got {shape}")
     views = sample["src_images"].shape[0]
     expected = {
         "ref_image": (3, height, width),

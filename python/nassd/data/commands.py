@@ -1,0 +1,73 @@
+"""The data subcommands of the ``nassd`` command line: ``synth`` and ``prepare-normals``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from .demon import read_scene
+from .io import read_npy
+from .normal_files import nas_normal_path, write_nas_normal
+from .normals import normals_from_depth
+from .synthetic import write_synthetic_dataset
+
+
+def add_synth_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``synth OUT --scenes N [--views V --height H --width W --seed S]``."""
+    parser = subparsers.add_parser(
+        "synth", help="write a synthetic dataset in the DeMoN layout",
+        description="Render random rooms of textured and textureless planes, boxes and spheres "
+                    "with exact depth, normals and poses, in the DeMoN layout.")
+    parser.add_argument("out", type=Path, help="output folder")
+    parser.add_argument("--scenes", type=int, required=True, help="number of scenes")
+    parser.add_argument("--views", type=int, default=3, help="views per scene (default 3)")
+    parser.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    parser.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.set_defaults(func=run_synth)
+    return parser
+
+
+def run_synth(args: argparse.Namespace) -> None:
+    scenes = write_synthetic_dataset(args.out, args.scenes, args.views, args.height, args.width,
+                                     args.seed)
+    print(f"wrote {len(scenes)} scenes of {args.views} views to {args.out}")
+
+
+def add_prepare_normals_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``prepare-normals DATA_DIR [--window 7]``."""
+    parser = subparsers.add_parser(
+        "prepare-normals", help="compute ground-truth normals from depth (NAS format)",
+        description="For every frame of the scenes listed in DATA_DIR/train.txt and test.txt, "
+                    "fit normals to the depth map and write "
+                    "DATA_DIR/new_normals/<scene>/<NNNN>_normal.npy.")
+    parser.add_argument("data_dir", type=Path, help="DeMoN-layout dataset root")
+    parser.add_argument("--window", type=int, default=7, help="plane-fit window (default 7)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing normal files")
+    parser.set_defaults(func=run_prepare_normals)
+    return parser
+
+
+def run_prepare_normals(args: argparse.Namespace) -> None:
+    names = []
+    for split in ("train", "test"):
+        list_file = args.data_dir / f"{split}.txt"
+        if list_file.is_file():
+            names += [n.strip() for n in list_file.read_text().splitlines() if n.strip()]
+    if not names:
+        raise FileNotFoundError(f"{args.data_dir}: no scenes in train.txt or test.txt")
+    written = 0
+    for name in tqdm(sorted(set(names)), desc="scenes", unit="scene"):
+        scene = read_scene(args.data_dir / name)
+        K = torch.from_numpy(scene.K)
+        for frame in scene.frames:
+            out = nas_normal_path(scene.path, frame)
+            if out.exists() and not args.overwrite:
+                continue
+            depth = torch.from_numpy(read_npy(scene.path / f"{frame}.npy", ndim=2)).float()
+            write_nas_normal(out, normals_from_depth(depth[None], K, window=args.window))
+            written += 1
+    print(f"wrote {written} normal maps under {args.data_dir / 'new_normals'}")

@@ -1,0 +1,42 @@
+import argparse
+
+import numpy as np
+
+from data_helpers import angle_degrees, smooth_interior
+from nassd.data.commands import add_prepare_normals_parser, add_synth_parser
+from nassd.data.demon import DemonDataset
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="nassd")
+    sub = p.add_subparsers(required=True)
+    add_synth_parser(sub)
+    add_prepare_normals_parser(sub)
+    return p
+
+
+def test_synth_then_prepare_normals(tmp_path):
+    out = tmp_path / "data"
+    args = parser().parse_args(["synth", str(out), "--scenes", "2", "--views", "2",
+                                "--height", "48", "--width", "64", "--seed", "3"])
+    args.func(args)
+    assert (out / "train.txt").read_text().split() == ["scene_00000"]
+    assert sorted(p.name for p in (out / "scene_00001").glob("*.png")) == ["0000.png", "0001.png"]
+    exact = DemonDataset(out, "test")[0]["normal"]
+
+    normal_file = out / "new_normals" / "scene_00001" / "0000_normal.npy"
+    before = normal_file.read_bytes()
+    args = parser().parse_args(["prepare-normals", str(out)])
+    args.func(args)
+    assert normal_file.read_bytes() == before, "existing normals are kept without --overwrite"
+
+    args = parser().parse_args(["prepare-normals", str(out), "--window", "5", "--overwrite"])
+    assert args.window == 5
+    args.func(args)
+    assert normal_file.read_bytes() != before
+    fitted = np.load(normal_file)
+    assert fitted.dtype == np.float16 and fitted.shape == (48, 64, 3)
+    sample = DemonDataset(out, "test")[0]
+    interior = smooth_interior(sample["depth"], exact, window=5)
+    assert interior.sum() > 1000
+    assert angle_degrees(sample["normal"], exact)[interior].mean() < 1.0
