@@ -1,0 +1,98 @@
+"""NNet: surface normals from a plane-sweep cost volume (paper §3.2), as a reusable head."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .backend import SliceNet, checkpointed, resolve_ops
+from .cost_volume import convbn_3d, voxel_coordinates
+from .regression import upsample_to_image
+
+PAPER_DILATIONS = (1, 2, 4, 6, 8, 1, 1)
+AUTHORS_DILATIONS = (1, 2, 4, 8, 16, 1, 1)
+
+
+class NormalHead(nn.Module):
+    """Normal map from any cost volume (B,C,D,h,w) with known plane depths and intrinsics.
+
+    The voxel coordinates (:func:`~nassd.models.cost_volume.voxel_coordinates`, 3 channels) are
+    concatenated to the volume; two conv-bn-relu 3D layers (``wc0``) map it to ``channels``; three
+    conv-bn-relu layers with kernel (2,3,3) and stride (2,1,1) halve the depth axis three times
+    (D -> D/8 slices, D >= 8); ``slice_net(reduce="normalized_sum")`` runs 7 conv3x3 layers (no
+    bias, LeakyReLU 0.1, ``dilations``) on every slice, sums the slices and L2-normalises: the
+    normal map at the volume's resolution. Optionally upsampled (bilinear) and renormalised.
+
+    Args:
+        in_channels: C of the volumes it will get (MVDNet: 64, dres0 and dres4 outputs).
+        channels: width of the 3D layers (32: authors').
+        widths: hidden widths of the slice network ((96, 96, 96, 64, 64, 32): authors'); the
+            output layer (3 channels) is added.
+        dilations: 7 dilations, ``PAPER_DILATIONS`` (default) or ``AUTHORS_DILATIONS``.
+        ops: ``"fused"`` or ``"reference"``.
+        checkpoint: recompute the 3D layers in backward.
+
+    Example:
+        >>> head = NormalHead(in_channels=8, ops="reference")
+        >>> normal = head(volume, depths, K4, out_factor=4)   # (B,3,4h,4w) unit vectors
+    """
+
+    def __init__(self, in_channels: int, channels: int = 32,
+                 widths: Sequence[int] = (96, 96, 96, 64, 64, 32),
+                 dilations: Sequence[int] = PAPER_DILATIONS, ops: str = "fused",
+                 checkpoint: bool = False):
+        super().__init__()
+        resolve_ops(ops)
+        self.in_channels, self.ops, self.checkpoint = in_channels, ops, checkpoint
+        self.wc0 = nn.Sequential(convbn_3d(in_channels + 3, channels), nn.ReLU(inplace=True),
+                                 convbn_3d(channels, channels), nn.ReLU(inplace=True))
+        self.pools = nn.ModuleList(
+            nn.Sequential(convbn_3d(channels, channels, (2, 3, 3), (2, 1, 1), (0, 1, 1)),
+                          nn.ReLU(inplace=True)) for _ in range(3))
+        self.slices = SliceNet(channels, tuple(widths) + (3,), dilations)
+
+    def forward(self, volume: torch.Tensor, depths: torch.Tensor, K: torch.Tensor,
+                out_factor: int = 1) -> torch.Tensor:
+        """Normal map of a cost volume.
+
+        Args:
+            volume: (B,C,D,h,w) cost-volume features, C = ``in_channels``.
+            depths: (B,D) depths of its planes (``inf`` allowed).
+            K: (B,3,3) intrinsics at the volume's (h, w).
+            out_factor: integer upsampling factor of the result (4 for an MVDNet volume).
+        Returns:
+            (B,3,out_factor*h,out_factor*w) unit normals in reference-camera coordinates (float32,
+            float64 for float64 input).
+        """
+        self._check(volume, depths, K)
+        B, _, D, h, w = volume.shape
+        coords = voxel_coordinates(depths, K, h, w, dtype=K.dtype if K.dtype == torch.float64
+                                   else torch.float32)
+        x = torch.cat([coords.to(volume.dtype), volume], 1)
+        ck = self.checkpoint
+        x = checkpointed(ck, self.wc0, self.wc0, x)
+        for pool in self.pools:
+            x = checkpointed(ck, pool, pool, x)
+        normal = self.slices(x, reduce="normalized_sum", ops=self.ops, checkpoint=ck)
+        out_dtype = torch.float64 if volume.dtype == torch.float64 else torch.float32
+        normal = normal.to(out_dtype)
+        if out_factor != 1:
+            normal = F.normalize(upsample_to_image(normal, out_factor), dim=1, eps=1e-12)
+        return normal
+
+    def _check(self, volume, depths, K) -> None:
+        if not isinstance(volume, torch.Tensor) or volume.dim() != 5:
+            raise ValueError(f"volume must be a (B,C,D,H,W) tensor, got "
+                             f"{tuple(volume.shape) if isinstance(volume, torch.Tensor) else type(volume).__name__}")
+        B, C, D = volume.shape[:3]
+        if C != self.in_channels:
+            raise ValueError(f"volume must have {self.in_channels} channels, got shape {tuple(volume.shape)}")
+        if D < 8:
+            raise ValueError(f"volume needs at least 8 planes (three depth halvings), got D={D}")
+        if depths.shape != (B, D):
+            raise ValueError(f"depths must be (B,D) = {(B, D)}, got shape {tuple(depths.shape)}")
+        if K.shape != (B, 3, 3):
+            raise ValueError(f"K must be (B,3,3) = {(B, 3, 3)}, got shape {tuple(K.shape)}")
+
