@@ -169,7 +169,9 @@ class MVDNet(nn.Module):
             cost = cost_j if cost is None else cost + cost_j
             if self.nnet is not None:
                 volume = volume_j if volume is None else volume + volume_j
-        cost = cost / S
+        if S > 1:
+            cost = cost / S
+            volume = volume / S if volume is not None else None
         # The full-resolution (B,D,H,W) softmax is recomputed in backward under checkpointing.
         regress = lambda c: soft_argmin_depth(c, depths, FEATURE_STRIDE)  # noqa: E731
         depth_init, _ = checkpointed(self.checkpoint, None, regress, cost)
@@ -177,6 +179,6 @@ class MVDNet(nn.Module):
         depth, probability = checkpointed(self.checkpoint, None, regress, cost)
         normal = None
         if self.nnet is not None:
-            normal = self.nnet(volume / S, depths, K4, out_factor=FEATURE_STRIDE)
+            normal = self.nnet(volume, depths, K4, out_factor=FEATURE_STRIDE)
         return MVDNetOutput(depth_init=depth_init, depth=depth, normal=normal,
                             probability=probability if return_probability else None)

@@ -68,11 +68,15 @@ class NormalHead(nn.Module):
         """
         self._check(volume, depths, K)
         B, _, D, h, w = volume.shape
-        coords = voxel_coordinates(depths, K, h, w, dtype=K.dtype if K.dtype == torch.float64
-                                   else torch.float32)
-        x = torch.cat([coords.to(volume.dtype), volume], 1)
+        coord_dtype = torch.float64 if K.dtype == torch.float64 else torch.float32
+
+        def first(v):
+            # Inside the checkpointed segment, so the (C+3)-channel copy is never stored.
+            coords = voxel_coordinates(depths, K, h, w, dtype=coord_dtype)
+            return self.wc0(torch.cat([coords.to(v.dtype), v], 1))
+
         ck = self.checkpoint
-        x = checkpointed(ck, self.wc0, self.wc0, x)
+        x = checkpointed(ck, self.wc0, first, volume)
         for pool in self.pools:
             x = checkpointed(ck, pool, pool, x)
         normal = self.slices(x, reduce="normalized_sum", ops=self.ops, checkpoint=ck)

@@ -1,0 +1,278 @@
+"""Benchmark of one NAS training step (and inference) in the memory settings of the pipeline.
+
+A training step is forward, all losses (L_z, L_n, L_c), backward and an Adam step of MVDNet on
+random images with a small camera motion. Settings:
+
+- ``authors``: ``ops="reference"`` without checkpointing (the original code's way);
+- ``efficient``: fused ops + activation checkpointing (the memory-efficient setting);
+- ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16).
+
+Each combination (setting, dtype) runs at each size; fp32 is plain float32, bf16 is
+``torch.autocast(dtype=torch.bfloat16)``. CUDA: median of ``torch.cuda.Event`` step times after
+warm-up, peak ``torch.cuda.max_memory_allocated`` over the timed steps (reset after warm-up);
+an out-of-memory error is reported as ``oom`` and the memory freed before the next run. Ratios
+are against ``authors`` fp32 at the same size in the same run. Every run is a flag away from
+being skipped (``--sizes``, ``--combos``, ``--no-inference``); ``--json`` is rewritten after
+every row, so a run cut short keeps what it measured.
+
+    # GPU, everything:
+    PYTHONPATH=.:python python bench/bench_train.py --device cuda --json bench/results/train.json
+    # one size, the memory-efficient setting only:
+    PYTHONPATH=.:python python bench/bench_train.py --device cuda --sizes 1920x1080:1 \\
+        --combos efficient:bf16
+    # CPU smoke check at a tiny size and width:
+    PYTHONPATH=.:python python bench/bench_train.py --device cpu --tiny --sizes 64x48:1 \\
+        --planes 16 --steps 1 --warmup 1
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+
+from nassd.losses import NASLoss
+from nassd.models import MVDNet
+
+SETTINGS = {  # name: (ops, checkpoint)
+    "authors": ("reference", False),
+    "efficient": ("fused", True),
+    "torch_best": ("reference", True),
+}
+DEFAULT_COMBOS = ("authors:fp32", "authors:bf16", "efficient:fp32", "efficient:bf16",
+                  "torch_best:bf16")
+DEFAULT_SIZES = ("320x240:3", "640x480:1", "640x480:3", "1280x960:1", "1920x1080:1",
+                 "1920x1080:4", "3840x2160:1")
+DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+# Small widths for a CPU smoke check; the layer structure is the full one.
+TINY = dict(feature_channels=8, feature_base=4, feature_blocks=(1, 1, 1, 1), volume_channels=8,
+            context_widths=(8,) * 6, nnet_channels=8, nnet_widths=(8,) * 6)
+
+
+def parse_size(text: str) -> Tuple[int, int, int]:
+    """``WxH:B`` -> (W, H, B); B defaults to 1."""
+    try:
+        res, _, batch = text.partition(":")
+        w, h = (int(v) for v in res.lower().split("x"))
+        return w, h, int(batch or 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH or WxH:B, got {text!r}") from None
+
+
+def parse_combo(text: str) -> Tuple[str, str]:
+    setting, _, dtype = text.partition(":")
+    if setting not in SETTINGS or dtype not in DTYPES:
+        raise argparse.ArgumentTypeError(
+            f"combo must be SETTING:DTYPE with SETTING in {sorted(SETTINGS)} and DTYPE in "
+            f"{sorted(DTYPES)}, got {text!r}")
+    return setting, dtype
+
+
+def make_batch(width: int, height: int, batch: int, views: int, device, seed: int = 0,
+               mindepth: float = 0.5, planes: int = 64):
+    """Images, K (focal 0.9 W), a small motion per source view, ground-truth depth and normals."""
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.rand(batch, 3, height, width, generator=g)
+    src = torch.rand(batch, views, 3, height, width, generator=g)
+    K = torch.tensor([[0.9 * width, 0.0, (width - 1) / 2], [0.0, 0.9 * width, (height - 1) / 2],
+                      [0.0, 0.0, 1.0]]).expand(batch, 3, 3).contiguous()
+    T = torch.eye(4).repeat(batch, views, 1, 1)
+    a = 0.02
+    T[:, :, :3, :3] = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
+                                    [-math.sin(a), 0.0, math.cos(a)]])
+    T[:, :, :3, 3] = torch.tensor([0.1, 0.01, 0.02])
+    depth = mindepth + (planes - 1) * mindepth * torch.rand(batch, 1, height, width, generator=g)
+    normal = torch.nn.functional.normalize(torch.randn(batch, 3, height, width, generator=g), dim=1)
+    return [t.to(device) for t in (ref, src, K, T, depth, normal)]
+
+
+class Timer:
+    """Milliseconds of a region: CUDA events on a GPU, perf_counter on the CPU."""
+
+    def __init__(self, device: torch.device):
+        self.cuda = device.type == "cuda"
+
+    def __enter__(self):
+        if self.cuda:
+            self.start, self.stop = (torch.cuda.Event(enable_timing=True),
+                                     torch.cuda.Event(enable_timing=True))
+            self.start.record()
+        else:
+            self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        if self.cuda:
+            self.stop.record()
+            self.stop.synchronize()
+            self.ms = self.start.elapsed_time(self.stop)
+        else:
+            self.ms = 1e3 * (time.perf_counter() - self.t0)
+
+
+def _is_oom(exc: BaseException) -> bool:
+    oom = getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError
+    return isinstance(exc, oom) or "out of memory" in str(exc).lower()
+
+
+def _free(device: torch.device) -> Optional[float]:
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        return torch.cuda.mem_get_info(device)[0] / 2**20
+    return None
+
+
+def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
+            device: torch.device, inference: bool = False) -> Dict:
+    """One row: median step (or inference) time and peak memory, or the failure's status."""
+    ops, checkpoint = SETTINGS[setting]
+    width, height, batch = size
+    row = dict(setting=("infer-" if inference else "") + setting, size=f"{width}x{height}",
+               batch=batch, dtype=dtype_name, step_ms=None, peak_mb=None, status="ok",
+               ops=ops, checkpoint=checkpoint and not inference, views=args.views,
+               planes=args.planes)
+    state = {}
+    try:
+        torch.manual_seed(0)
+        widths = TINY if args.tiny else {}
+        model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
+                       **widths).to(device)
+        loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
+        optim = torch.optim.Adam(model.parameters(), lr=2e-4)
+        state.update(model=model, optim=optim)
+        ref, src, K, T, depth, normal = make_batch(width, height, batch, args.views, device,
+                                                   planes=args.planes)
+        amp = DTYPES[dtype_name]
+
+        def step():
+            with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+                if inference:
+                    with torch.no_grad():
+                        model(ref, src, K, T)
+                    return
+                terms = loss_fn(model(ref, src, K, T), depth, normal, K)
+            optim.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            optim.step()
+
+        model.train(not inference)
+        for _ in range(args.warmup):
+            step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+        times = []
+        for _ in range(args.steps):
+            with Timer(device) as t:
+                step()
+            times.append(t.ms)
+        row["step_ms"] = statistics.median(times)
+        if device.type == "cuda":
+            row["peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    except (RuntimeError, torch.cuda.OutOfMemoryError) as exc:  # noqa: B014 (OOM subclasses)
+        if not _is_oom(exc):
+            row["status"] = f"error: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+        else:
+            row["status"] = "oom"
+    finally:
+        state.clear()
+        free = _free(device)
+        if row["status"] == "oom" and free is not None:
+            row["status"] = f"oom (free after: {free:.0f} MiB)"
+    return row
+
+
+def card_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+
+
+def format_rows(rows: Sequence[Dict]) -> str:
+    """A table with the time and memory ratio against authors/fp32 at the same size/batch."""
+    base = {(r["size"], r["batch"], r["setting"].startswith("infer-")): r for r in rows
+            if r["setting"] in ("authors", "infer-authors") and r["dtype"] == "fp32"
+            and r["status"] == "ok"}
+    head = ["setting", "size", "batch", "dtype", "step_ms", "peak_mb", "speedup", "mem_ratio",
+            "status"]
+    table = [head]
+    for r in rows:
+        b = base.get((r["size"], r["batch"], r["setting"].startswith("infer-")))
+        speed = (b["step_ms"] / r["step_ms"]) if b and r["step_ms"] else None
+        mem = (b["peak_mb"] / r["peak_mb"]) if b and b["peak_mb"] and r["peak_mb"] else None
+        vals = dict(r, speedup=speed, mem_ratio=mem, status=r["status"][:60])
+        table.append([f"{vals[h]:.2f}" if isinstance(vals[h], float) else
+                      ("-" if vals[h] is None else str(vals[h])) for h in head])
+    widths = [max(len(line[i]) for line in table) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in table)
+
+
+def _write_json(path: str, rows: List[Dict]) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(rows, f, indent=1)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> List[Dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n\n", 1)[1])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--sizes", type=parse_size, nargs="+",
+                        default=[parse_size(s) for s in DEFAULT_SIZES],
+                        help=f"WxH:B training sizes (default: {' '.join(DEFAULT_SIZES)})")
+    parser.add_argument("--combos", type=parse_combo, nargs="+",
+                        default=[parse_combo(c) for c in DEFAULT_COMBOS],
+                        help=f"SETTING:DTYPE (default: {' '.join(DEFAULT_COMBOS)})")
+    parser.add_argument("--no-train", action="store_true", help="skip the training steps")
+    parser.add_argument("--no-inference", action="store_true", help="skip the inference runs")
+    parser.add_argument("--inference-size", type=parse_size, default=parse_size("640x480:1"))
+    parser.add_argument("--planes", type=int, default=64)
+    parser.add_argument("--views", type=int, default=1, help="source views per sample")
+    parser.add_argument("--steps", type=int, default=5, help="timed steps (median reported)")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--tiny", action="store_true", help="small widths (CPU smoke check)")
+    parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is available")
+    card = card_name(device)
+    print(f"NAS training step on {card}; torch {torch.__version__}; {args.views} source view(s), "
+          f"{args.planes} planes{', tiny widths' if args.tiny else ''}", flush=True)
+    jobs = [] if args.no_train else [(s, d, size, False) for size in args.sizes
+                                     for s, d in args.combos]
+    if not args.no_inference:
+        # Without gradients checkpointing does nothing: one inference run per (ops, dtype).
+        seen = set()
+        for s, d in args.combos:
+            if (SETTINGS[s][0], d) not in seen:
+                seen.add((SETTINGS[s][0], d))
+                jobs.append((s, d, args.inference_size, True))
+    rows: List[Dict] = []
+    for setting, dtype_name, size, inference in jobs:
+        row = run_one(setting, dtype_name, size, args, device, inference)
+        row.update(card=card, torch=torch.__version__)
+        rows.append(row)
+        print(f"  {row['setting']} {row['size']}:{row['batch']} {dtype_name}: "
+              f"{row['step_ms'] if row['step_ms'] is None else round(row['step_ms'], 1)} ms, "
+              f"{row['peak_mb'] if row['peak_mb'] is None else round(row['peak_mb'])} MiB, "
+              f"{row['status']}", file=sys.stderr, flush=True)
+        if args.json:
+            _write_json(args.json, rows)
+    print(format_rows(rows))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
