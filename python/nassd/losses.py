@@ -85,7 +85,8 @@ class NASLoss(nn.Module):
             terms["depth_init"] = masked_smooth_l1(output.depth_init, depth_gt, mask, self.beta)
         normal = output.final_normal
         if normal_gt is not None and normal is not None:
-            has_normal = (normal_gt != 0).any(1, keepdim=True) & torch.isfinite(normal_gt).all(1, keepdim=True)
+            has_normal = ((normal_gt != 0).any(1, keepdim=True)
+                          & torch.isfinite(normal_gt).all(1, keepdim=True))
             terms["normal"] = masked_smooth_l1(normal, normal_gt, mask & has_normal, self.beta)
         use_c = stage2 if self.consistency == "auto" else bool(self.consistency)
         if use_c and self.lambda_c != 0:

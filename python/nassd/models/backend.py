@@ -57,9 +57,9 @@ def _frozen_batchnorm_stats(module: nn.Module) -> Iterator[None]:
 def checkpointed(enabled: bool, module: Optional[nn.Module], fn: Callable, *args):
     """``fn(*args)`` under activation checkpointing when ``enabled`` and gradients are on.
 
-    ``module`` owns the BatchNorm layers ``fn`` uses (None: it has none); their running statistics are updated by the
-    first forward only, not again when backward recomputes it, so the model's state is the same
-    with and without checkpointing.
+    ``module`` owns the BatchNorm layers ``fn`` uses (None: it has none); their running
+    statistics are updated by the first forward only, not again when backward recomputes it, so
+    the model's state is the same with and without checkpointing.
     """
     if not (enabled and torch.is_grad_enabled()):
         return fn(*args)

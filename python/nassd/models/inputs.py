@@ -32,7 +32,8 @@ def check_mvs_inputs(ref_image, src_images, K, src_T_ref, multiple: int) -> None
     if H % multiple or W % multiple:
         raise ValueError(f"ref_image height and width must be multiples of {multiple} (the "
                          f"features are at 1/{multiple} resolution), got {H}x{W}")
-    if src_images.dim() != 5 or src_images.shape[0] != B or tuple(src_images.shape[2:]) != (3, H, W):
+    if (src_images.dim() != 5 or src_images.shape[0] != B
+            or tuple(src_images.shape[2:]) != (3, H, W)):
         raise ValueError(f"src_images must be (B,S,3,H,W) = ({B},S,3,{H},{W}), got shape "
                          f"{_shape(src_images)}")
     S = src_images.shape[1]

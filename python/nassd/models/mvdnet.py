@@ -100,7 +100,8 @@ class MVDNet(nn.Module):
         if not mindepth > 0:
             raise ValueError(f"mindepth must be positive, got {mindepth}")
         if cost_mode == "correlation" and (groups < 1 or feature_channels % groups):
-            raise ValueError(f"groups must divide feature_channels={feature_channels}, got {groups}")
+            raise ValueError(f"groups must divide feature_channels={feature_channels}, "
+                             f"got {groups}")
         self.num_planes, self.mindepth = int(num_planes), float(mindepth)
         self.ops, self.checkpoint = ops, bool(checkpoint)
         self.features = SPPFeatureExtractor(feature_channels, feature_base, feature_blocks)

@@ -28,7 +28,8 @@ class NASModel(nn.Module):
                  freeze_mvdnet: bool = True):
         super().__init__()
         if consistency is not None and mvdnet.nnet is None:
-            raise ValueError("the consistency module needs normals: build mvdnet with with_nnet=True")
+            raise ValueError("the consistency module needs normals: build mvdnet with "
+                             "with_nnet=True")
         self.mvdnet, self.consistency = mvdnet, consistency
         self.freeze_mvdnet = bool(freeze_mvdnet and consistency is not None)
 

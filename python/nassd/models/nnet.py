@@ -87,12 +87,14 @@ class NormalHead(nn.Module):
         return normal
 
     def _check(self, volume, depths, K) -> None:
-        if not isinstance(volume, torch.Tensor) or volume.dim() != 5:
-            raise ValueError(f"volume must be a (B,C,D,H,W) tensor, got "
-                             f"{tuple(volume.shape) if isinstance(volume, torch.Tensor) else type(volume).__name__}")
+        if not isinstance(volume, torch.Tensor):
+            raise TypeError(f"volume must be a torch.Tensor, got {type(volume).__name__}")
+        if volume.dim() != 5:
+            raise ValueError(f"volume must be (B,C,D,H,W), got shape {tuple(volume.shape)}")
         B, C, D = volume.shape[:3]
         if C != self.in_channels:
-            raise ValueError(f"volume must have {self.in_channels} channels, got shape {tuple(volume.shape)}")
+            raise ValueError(f"volume must have {self.in_channels} channels, got shape "
+                             f"{tuple(volume.shape)}")
         if D < 8:
             raise ValueError(f"volume needs at least 8 planes (three depth halvings), got D={D}")
         if depths.shape != (B, D):
