@@ -68,7 +68,7 @@ torch.library.register_autograd("nassd::normalized_slice_sum", _nss_backward,
 
 # --- slice_net -----------------------------------------------------------------------------------
 @torch.library.register_fake("nassd::slice_net")
-def _(volume, weights, dilations, shared=None, negative_slope=0.1, reduce="sum", chunk=0):
+def _(volume, weights, dilations, shared, negative_slope, reduce, chunk):
     B, _, S, H, W = volume.shape
     cout = weights[-1].shape[0]
     if reduce == "none":

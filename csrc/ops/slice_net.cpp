@@ -190,8 +190,10 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> slice_net_backward(
 
 TORCH_LIBRARY_FRAGMENT(nassd, m) {
   // chunk: slices folded into the batch at a time (the Python wrapper picks it when None).
-  m.def("slice_net(Tensor volume, Tensor[] weights, int[] dilations, Tensor? shared=None, "
-        "float negative_slope=0.1, str reduce=\"sum\", int chunk=1) -> Tensor");
+  // No defaults: with a Tensor[] input, torch.library's autograd wrapper needs every argument
+  // present to match backward's returns to the inputs (defaulted trailing ones are dropped).
+  m.def("slice_net(Tensor volume, Tensor[] weights, int[] dilations, Tensor? shared, "
+        "float negative_slope, str reduce, int chunk) -> Tensor");
   // grad_shared is an empty (0,) tensor when shared is None.
   m.def("_slice_net_backward(Tensor grad, Tensor volume, Tensor[] weights, int[] dilations, "
         "Tensor? shared, float negative_slope, str reduce, int chunk) -> (Tensor, Tensor[], Tensor)");
