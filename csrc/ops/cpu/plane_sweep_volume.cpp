@@ -1,0 +1,334 @@
+// CPU kernels of nassd::plane_sweep_volume and nassd::_plane_sweep_volume_backward (DESIGN §3.1).
+//
+// A reference pixel (u,v) at inverse depth w lands at q = M (u,v,1) + w m in the source image
+// (plane_sweep_projection), x = q0/q2, y = q1/q2, and src is sampled there bilinearly with zero
+// padding, pixel centres at integer coordinates (grid_sample, align_corners=False, on
+// (2x+1)/Ws - 1). Neither pass keeps a sampling grid for the whole volume: the forward computes
+// the taps of one row of W pixels and streams over the channels, the backward computes the taps
+// of one plane at a time.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <cstring>
+#include <vector>
+
+#include "ops/plane_sweep_volume.h"
+
+namespace nassd {
+namespace {
+
+// The four bilinear taps of one sample: the top-left tap's flat index into a (Hs,Ws) image and
+// the weights of the taps base, base+1, base+Ws, base+Ws+1. The base is clamped so that all four
+// lie inside the image (Hs,Ws >= 2, see sampling_source); taps that fall outside get weight 0, so
+// that they can be read (forward) or accumulated into (backward) without a branch.
+template <typename T>
+struct BilinearTaps {
+  int64_t base;
+  T weight[4];
+};
+
+// The two taps along one axis of an image of n >= 2 pixels for a coordinate c in (-1, n):
+// the first tap i0 in [0, n-2] and the weights of i0 and i0+1 (zero-padding semantics).
+template <typename T>
+inline int64_t axis_taps(T c, int64_t n, T& w0, T& w1) {
+  const T f = std::floor(c);
+  int64_t i0 = static_cast<int64_t>(f);
+  const T a = c - f;
+  w0 = T(1) - a;
+  w1 = a;
+  if (i0 < 0) {  // c in (-1, 0): only pixel 0, with weight a
+    i0 = 0;
+    w0 = a;
+    w1 = T(0);
+  } else if (i0 > n - 2) {  // c in [n-1, n): only pixel n-1, with weight 1-a
+    i0 = n - 2;
+    w1 = w0;
+    w0 = T(0);
+  }
+  return i0;
+}
+
+// Taps of the reference pixel (u,v) at inverse depth w. `P` is the (12,) projection [M | m].
+template <typename T>
+inline void project_taps(const T* P, T u, T v, T w, int64_t Hs, int64_t Ws, BilinearTaps<T>& t) {
+  t.base = 0;
+  t.weight[0] = t.weight[1] = t.weight[2] = t.weight[3] = T(0);
+  const T q2 = P[6] * u + P[7] * v + P[8] + w * P[11];
+  // At or behind the source camera (and NaN, from 0 * inf): no sample.
+  if (!(q2 > T(0))) return;
+  const T x = (P[0] * u + P[1] * v + P[2] + w * P[9]) / q2;
+  const T y = (P[3] * u + P[4] * v + P[5] + w * P[10]) / q2;
+  // Bounds in floating point before any conversion to int: huge, inf and NaN coordinates fail
+  // here. Outside (-1, Ws) x (-1, Hs) all four taps are in the zero padding.
+  if (!(x > T(-1) && x < T(Ws) && y > T(-1) && y < T(Hs))) return;
+  T wx0, wx1, wy0, wy1;
+  const int64_t x0 = axis_taps(x, Ws, wx0, wx1);
+  const int64_t y0 = axis_taps(y, Hs, wy0, wy1);
+  t.base = y0 * Ws + x0;
+  t.weight[0] = wy0 * wx0;
+  t.weight[1] = wy0 * wx1;
+  t.weight[2] = wy1 * wx0;
+  t.weight[3] = wy1 * wx1;
+}
+
+// Inverse depths of the reference pixels for hypothesis d: planes (B,D) or per-pixel (B,D,H,W);
+// 1/inf = 0 is the plane at infinity.
+template <typename T>
+struct InverseDepths {
+  const T* depths;
+  int64_t D, H, W;
+  bool per_pixel;
+
+  inline T at(int64_t b, int64_t d, int64_t h, int64_t x) const {
+    const T z = per_pixel ? depths[((b * D + d) * H + h) * W + x] : depths[b * D + d];
+    return T(1) / z;
+  }
+};
+
+// Taps of the W pixels of reference row h, plane d, batch b.
+template <typename T>
+inline void row_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t d, int64_t h,
+                     int64_t W, int64_t Hs, int64_t Ws, BilinearTaps<T>* taps) {
+  const T v = static_cast<T>(h);
+  for (int64_t x = 0; x < W; ++x) {
+    project_taps(P, static_cast<T>(x), v, inv.at(b, d, h, x), Hs, Ws, taps[x]);
+  }
+}
+
+template <typename scalar_t, typename opmath_t>
+inline opmath_t sample(const scalar_t* image, int64_t Ws, const BilinearTaps<opmath_t>& t) {
+  const scalar_t* p = image + t.base;
+  return t.weight[0] * static_cast<opmath_t>(p[0]) + t.weight[1] * static_cast<opmath_t>(p[1]) +
+         t.weight[2] * static_cast<opmath_t>(p[Ws]) + t.weight[3] * static_cast<opmath_t>(p[Ws + 1]);
+}
+
+template <typename opmath_t>
+inline void scatter(opmath_t* image, int64_t Ws, const BilinearTaps<opmath_t>& t, opmath_t g) {
+  opmath_t* p = image + t.base;
+  p[0] += t.weight[0] * g;
+  p[1] += t.weight[1] * g;
+  p[Ws] += t.weight[2] * g;
+  p[Ws + 1] += t.weight[3] * g;
+}
+
+at::ScalarType opmath_dtype(at::ScalarType t) {
+  return t == at::kDouble ? at::kDouble : at::kFloat;
+}
+
+int64_t output_channels(int64_t mode, int64_t C, int64_t groups) {
+  return mode == kConcat ? 2 * C : mode == kWarp ? C : groups;
+}
+
+// The taps need an image of at least 2x2 pixels. A smaller one is padded with zeros at the bottom
+// and right, which samples the same values (zero padding); its gradient is cropped back.
+at::Tensor sampling_source(const at::Tensor& src) {
+  const int64_t Hs = src.size(2), Ws = src.size(3);
+  if (Hs >= 2 && Ws >= 2) return src.contiguous();
+  auto padded = at::zeros({src.size(0), src.size(1), std::max<int64_t>(Hs, 2),
+                           std::max<int64_t>(Ws, 2)}, src.options());
+  padded.narrow(2, 0, Hs).narrow(3, 0, Ws).copy_(src);
+  return padded;
+}
+
+template <typename scalar_t>
+void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& proj,
+                                const at::Tensor& depths, int64_t mode, int64_t groups,
+                                at::Tensor& out) {
+  using opmath_t = at::opmath_type<scalar_t>;
+  const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
+  const int64_t Hs = src.size(2), Ws = src.size(3), D = depths.size(1);
+  const int64_t Cout = out.size(1), Cg = C / groups;
+  const int64_t HW = H * W, HsWs = Hs * Ws;
+  const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
+  const scalar_t* src_p = src.const_data_ptr<scalar_t>();
+  const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
+  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
+  scalar_t* out_p = out.mutable_data_ptr<scalar_t>();
+  // Output row (b, c, d, h) of W values.
+  auto out_row = [&](int64_t b, int64_t c, int64_t d, int64_t h) {
+    return out_p + (((b * Cout + c) * D + d) * H + h) * W;
+  };
+
+  const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, W * C));
+  at::parallel_for(0, B * D * H, grain, [&](int64_t begin, int64_t end) {
+    std::vector<BilinearTaps<opmath_t>> taps(W);
+    std::vector<opmath_t> acc(mode == kCorrelation ? W : 0);
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
+      row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
+      const scalar_t* ref_b = ref_p + b * C * HW + h * W;
+      const scalar_t* src_b = src_p + b * C * HsWs;
+      if (mode == kCorrelation) {
+        // Per group, the mean over its C/G channels of ref * warped.
+        for (int64_t g = 0; g < groups; ++g) {
+          std::fill(acc.begin(), acc.end(), opmath_t(0));
+          for (int64_t c = g * Cg; c < (g + 1) * Cg; ++c) {
+            const scalar_t* r = ref_b + c * HW;
+            const scalar_t* s = src_b + c * HsWs;
+            for (int64_t x = 0; x < W; ++x) {
+              acc[x] += static_cast<opmath_t>(r[x]) * sample(s, Ws, taps[x]);
+            }
+          }
+          scalar_t* o = out_row(b, g, d, h);
+          const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(Cg);
+          for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(acc[x] * scale);
+        }
+        continue;
+      }
+      const int64_t warped_offset = mode == kConcat ? C : 0;
+      for (int64_t c = 0; c < C; ++c) {
+        if (mode == kConcat) std::memcpy(out_row(b, c, d, h), ref_b + c * HW, W * sizeof(scalar_t));
+        const scalar_t* s = src_b + c * HsWs;
+        scalar_t* o = out_row(b, warped_offset + c, d, h);
+        for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(sample(s, Ws, taps[x]));
+      }
+    }
+  });
+}
+
+// Backward. Each task owns whole channels (b,c) of grad_ref and grad_src, so the scatter through
+// the taps needs no atomics; the channels are split into one block per thread, and each task
+// computes the taps of one row at a time for its block (the projections are computed once per
+// thread rather than once in all: a small cost next to the C/threads channels they serve).
+// acc_ref (B,C,H,W; undefined for warp) and acc_src (B,C,Hs,Ws) are zeroed opmath accumulators.
+template <typename scalar_t>
+void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref, const at::Tensor& src,
+                                 const at::Tensor& proj, const at::Tensor& depths, int64_t mode,
+                                 int64_t groups, at::Tensor& acc_ref, at::Tensor& acc_src) {
+  using opmath_t = at::opmath_type<scalar_t>;
+  const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
+  const int64_t Hs = src.size(2), Ws = src.size(3), D = depths.size(1);
+  const int64_t Cout = grad.size(1), Cg = C / groups;
+  const int64_t HW = H * W, HsWs = Hs * Ws;
+  const scalar_t* grad_p = grad.const_data_ptr<scalar_t>();
+  const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
+  const scalar_t* src_p = src.const_data_ptr<scalar_t>();
+  const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
+  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
+  opmath_t* acc_ref_p = mode == kWarp ? nullptr : acc_ref.mutable_data_ptr<opmath_t>();
+  opmath_t* acc_src_p = acc_src.mutable_data_ptr<opmath_t>();
+  const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(mode == kCorrelation ? Cg : 1);
+  // Row (b, c, d, h) of grad.
+  auto grad_row = [&](int64_t b, int64_t c, int64_t d, int64_t h) {
+    return grad_p + (((b * Cout + c) * D + d) * H + h) * W;
+  };
+
+  const int64_t channels = B * C;
+  const int64_t grain = (channels + at::get_num_threads() - 1) / at::get_num_threads();
+  at::parallel_for(0, channels, grain, [&](int64_t begin, int64_t end) {
+    std::vector<BilinearTaps<opmath_t>> taps(W);
+    for (int64_t b = begin / C; b * C < end; ++b) {
+      const int64_t c_begin = std::max(begin, b * C) - b * C, c_end = std::min(end, (b + 1) * C) - b * C;
+      for (int64_t d = 0; d < D; ++d) {
+        for (int64_t h = 0; h < H; ++h) {
+          row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
+          for (int64_t c = c_begin; c < c_end; ++c) {
+            // The gradient of the warped channel c: concat grad[C+c], warp grad[c],
+            // correlation grad[c / Cg].
+            const scalar_t* g = grad_row(b, mode == kConcat ? C + c : mode == kWarp ? c : c / Cg, d, h);
+            opmath_t* gs = acc_src_p + (b * C + c) * HsWs;
+            if (mode == kWarp) {
+              for (int64_t x = 0; x < W; ++x) scatter(gs, Ws, taps[x], static_cast<opmath_t>(g[x]));
+              continue;
+            }
+            opmath_t* gr = acc_ref_p + (b * C + c) * HW + h * W;
+            if (mode == kConcat) {
+              // out[c] = ref[c] for every plane: grad_ref[c] = sum_d grad[c, d].
+              const scalar_t* g_ref = grad_row(b, c, d, h);
+              for (int64_t x = 0; x < W; ++x) {
+                gr[x] += static_cast<opmath_t>(g_ref[x]);
+                scatter(gs, Ws, taps[x], static_cast<opmath_t>(g[x]));
+              }
+              continue;
+            }
+            // out[g] = mean over the group's channels of ref[c] * warped[c]:
+            // grad_ref[c] += grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
+            const scalar_t* r = ref_p + (b * C + c) * HW + h * W;
+            const scalar_t* s = src_p + (b * C + c) * HsWs;
+            for (int64_t x = 0; x < W; ++x) {
+              const opmath_t gx = static_cast<opmath_t>(g[x]) * scale;
+              gr[x] += gx * sample(s, Ws, taps[x]);
+              scatter(gs, Ws, taps[x], gx * static_cast<opmath_t>(r[x]));
+            }
+          }
+        }
+      }
+    }
+  });
+}
+
+at::Tensor plane_sweep_volume_cpu(const at::Tensor& ref_in, const at::Tensor& src_in,
+                                  const at::Tensor& K_ref, const at::Tensor& K_src,
+                                  const at::Tensor& src_T_ref, const at::Tensor& depths_in,
+                                  c10::string_view mode_name, int64_t groups) {
+  const int64_t mode = plane_sweep_mode(mode_name);
+  check_plane_sweep_inputs(ref_in, src_in, K_ref, K_src, src_T_ref, depths_in, mode, groups);
+  const int64_t B = ref_in.size(0), C = ref_in.size(1), H = ref_in.size(2), W = ref_in.size(3);
+  const int64_t D = depths_in.size(1);
+  auto out = at::empty({B, output_channels(mode, C, groups), D, H, W}, ref_in.options());
+  if (out.numel() == 0) return out;
+  const auto ref = ref_in.contiguous();
+  const auto src = sampling_source(src_in);
+  const auto opmath = opmath_dtype(ref.scalar_type());
+  const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
+  const auto depths = depths_in.to(opmath).contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
+                                  "plane_sweep_volume_cpu", [&] {
+                                    plane_sweep_forward_kernel<scalar_t>(ref, src, proj, depths,
+                                                                         mode, groups, out);
+                                  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
+    const at::Tensor& grad_in, const at::Tensor& ref_in, const at::Tensor& src_in,
+    const at::Tensor& K_ref, const at::Tensor& K_src, const at::Tensor& src_T_ref,
+    const at::Tensor& depths_in, c10::string_view mode_name, int64_t groups) {
+  const int64_t mode = plane_sweep_mode(mode_name);
+  check_plane_sweep_inputs(ref_in, src_in, K_ref, K_src, src_T_ref, depths_in, mode, groups);
+  const int64_t B = ref_in.size(0), C = ref_in.size(1), H = ref_in.size(2), W = ref_in.size(3);
+  const int64_t D = depths_in.size(1);
+  const std::vector<int64_t> out_shape{B, output_channels(mode, C, groups), D, H, W};
+  TORCH_CHECK(grad_in.sizes() == at::IntArrayRef(out_shape),
+              "_plane_sweep_volume_backward: grad must have the shape of the output ", out_shape,
+              ", got ", grad_in.sizes());
+  TORCH_CHECK(grad_in.device() == ref_in.device(), "_plane_sweep_volume_backward: grad is on ",
+              grad_in.device(), " but ref is on ", ref_in.device());
+  if (grad_in.numel() == 0 || ref_in.numel() == 0) {
+    return {at::zeros(ref_in.sizes(), ref_in.options()), at::zeros(src_in.sizes(), src_in.options())};
+  }
+  const auto grad = grad_in.to(ref_in.scalar_type()).contiguous();
+  const auto ref = ref_in.contiguous();
+  const auto src = sampling_source(src_in);
+  const auto opmath = opmath_dtype(ref.scalar_type());
+  const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
+  const auto depths = depths_in.to(opmath).contiguous();
+  // Accumulators in opmath; for float and double they are the gradients themselves.
+  const auto acc_options = ref.options().dtype(opmath);
+  at::Tensor acc_ref = mode == kWarp ? at::Tensor() : at::zeros(ref.sizes(), acc_options);
+  at::Tensor acc_src = at::zeros(src.sizes(), acc_options);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
+                                  "plane_sweep_volume_backward_cpu", [&] {
+                                    plane_sweep_backward_kernel<scalar_t>(
+                                        grad, ref, src, proj, depths, mode, groups, acc_ref,
+                                        acc_src);
+                                  });
+  // Crop the padding of a source smaller than 2x2 (sampling_source); cast half/bf16 back.
+  auto grad_src = acc_src.narrow(2, 0, src_in.size(2)).narrow(3, 0, src_in.size(3))
+                      .to(src_in.scalar_type()).contiguous();
+  auto grad_ref = mode == kWarp ? at::zeros(ref_in.sizes(), ref_in.options())
+                                : acc_ref.to(ref_in.scalar_type());
+  return {grad_ref, grad_src};
+}
+
+}  // namespace
+}  // namespace nassd
+
+TORCH_LIBRARY_IMPL(nassd, CPU, m) {
+  m.impl("plane_sweep_volume", &nassd::plane_sweep_volume_cpu);
+  m.impl("_plane_sweep_volume_backward", &nassd::plane_sweep_volume_backward_cpu);
+}
