@@ -99,20 +99,40 @@ inline void row_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t
   }
 }
 
-template <typename scalar_t, typename opmath_t>
-inline opmath_t sample(const scalar_t* image, int64_t Ws, const BilinearTaps<opmath_t>& t) {
-  const scalar_t* p = image + t.base;
-  return t.weight[0] * static_cast<opmath_t>(p[0]) + t.weight[1] * static_cast<opmath_t>(p[1]) +
-         t.weight[2] * static_cast<opmath_t>(p[Ws]) + t.weight[3] * static_cast<opmath_t>(p[Ws + 1]);
+// No tap inside the source image (outside it, or at or behind the source camera).
+template <typename T>
+inline bool no_sample(const BilinearTaps<T>& t) {
+  return t.weight[0] == T(0) && t.weight[1] == T(0) && t.weight[2] == T(0) && t.weight[3] == T(0);
 }
 
-template <typename opmath_t>
-inline void scatter(opmath_t* image, int64_t Ws, const BilinearTaps<opmath_t>& t, opmath_t g) {
-  opmath_t* p = image + t.base;
-  p[0] += t.weight[0] * g;
-  p[1] += t.weight[1] * g;
-  p[Ws] += t.weight[2] * g;
-  p[Ws + 1] += t.weight[3] * g;
+// The kernels read the source channels-last, (Hs,Ws,C) per batch in opmath: the n channels of one
+// tap are contiguous (pixel `stride` apart), so sampling and scattering are loops over channels
+// with one weight each, which the compiler vectorises.
+template <typename T>
+inline void sample_channels(const T* __restrict image, int64_t stride, int64_t Ws, int64_t n,
+                            const BilinearTaps<T>& t, T* __restrict out) {
+  const T* p0 = image + t.base * stride;
+  const T* p1 = p0 + stride;
+  const T* p2 = p0 + Ws * stride;
+  const T* p3 = p2 + stride;
+  const T w0 = t.weight[0], w1 = t.weight[1], w2 = t.weight[2], w3 = t.weight[3];
+  for (int64_t c = 0; c < n; ++c) out[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
+}
+
+template <typename T>
+inline void axpy(T* __restrict y, const T* __restrict x, T a, int64_t n) {
+  for (int64_t c = 0; c < n; ++c) y[c] += a * x[c];
+}
+
+// The adjoint of sample_channels into a channels-last (Hs,Ws,n) accumulator.
+template <typename T>
+inline void scatter_channels(T* image, int64_t Ws, int64_t n, const BilinearTaps<T>& t,
+                             const T* __restrict grad) {
+  T* p0 = image + t.base * n;
+  axpy(p0, grad, t.weight[0], n);
+  axpy(p0 + n, grad, t.weight[1], n);
+  axpy(p0 + Ws * n, grad, t.weight[2], n);
+  axpy(p0 + (Ws + 1) * n, grad, t.weight[3], n);
 }
 
 at::ScalarType opmath_dtype(at::ScalarType t) {
@@ -134,17 +154,22 @@ at::Tensor sampling_source(const at::Tensor& src) {
   return padded;
 }
 
+// Forward, parallel over output rows (b,d,h): the taps of the row's W pixels, the warped row of
+// all channels as a (W,C) tile, then one contiguous output row per channel.
+// src_cl: (B,Hs,Ws,C) opmath; ref_cl: (B,H,W,C) opmath for correlation, else undefined.
 template <typename scalar_t>
-void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& proj,
+void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
+                                const at::Tensor& src_cl, const at::Tensor& proj,
                                 const at::Tensor& depths, int64_t mode, int64_t groups,
                                 at::Tensor& out) {
   using opmath_t = at::opmath_type<scalar_t>;
   const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
-  const int64_t Hs = src.size(2), Ws = src.size(3), D = depths.size(1);
+  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = depths.size(1);
   const int64_t Cout = out.size(1), Cg = C / groups;
   const int64_t HW = H * W, HsWs = Hs * Ws;
   const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
-  const scalar_t* src_p = src.const_data_ptr<scalar_t>();
+  const opmath_t* ref_cl_p = mode == kCorrelation ? ref_cl.const_data_ptr<opmath_t>() : nullptr;
+  const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
   const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
   scalar_t* out_p = out.mutable_data_ptr<scalar_t>();
@@ -152,61 +177,71 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& src, co
   auto out_row = [&](int64_t b, int64_t c, int64_t d, int64_t h) {
     return out_p + (((b * Cout + c) * D + d) * H + h) * W;
   };
+  const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(Cg);
 
   const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, W * C));
   at::parallel_for(0, B * D * H, grain, [&](int64_t begin, int64_t end) {
     std::vector<BilinearTaps<opmath_t>> taps(W);
-    std::vector<opmath_t> acc(mode == kCorrelation ? W : 0);
+    std::vector<opmath_t> tile(W * C);  // (W,C) warped row
     for (int64_t row = begin; row < end; ++row) {
       const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
       row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
-      const scalar_t* ref_b = ref_p + b * C * HW + h * W;
-      const scalar_t* src_b = src_p + b * C * HsWs;
+      const opmath_t* src_b = src_p + b * HsWs * C;
+      for (int64_t x = 0; x < W; ++x) {
+        opmath_t* t = tile.data() + x * C;
+        if (no_sample(taps[x])) {
+          std::fill(t, t + C, opmath_t(0));
+        } else {
+          sample_channels(src_b, C, Ws, C, taps[x], t);
+        }
+      }
       if (mode == kCorrelation) {
         // Per group, the mean over its C/G channels of ref * warped.
+        const opmath_t* r = ref_cl_p + (b * HW + h * W) * C;
+        for (int64_t i = 0; i < W * C; ++i) tile[i] *= r[i];
         for (int64_t g = 0; g < groups; ++g) {
-          std::fill(acc.begin(), acc.end(), opmath_t(0));
-          for (int64_t c = g * Cg; c < (g + 1) * Cg; ++c) {
-            const scalar_t* r = ref_b + c * HW;
-            const scalar_t* s = src_b + c * HsWs;
-            for (int64_t x = 0; x < W; ++x) {
-              acc[x] += static_cast<opmath_t>(r[x]) * sample(s, Ws, taps[x]);
-            }
-          }
           scalar_t* o = out_row(b, g, d, h);
-          const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(Cg);
-          for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(acc[x] * scale);
+          for (int64_t x = 0; x < W; ++x) {
+            const opmath_t* t = tile.data() + x * C + g * Cg;
+            opmath_t acc = 0;
+            for (int64_t c = 0; c < Cg; ++c) acc += t[c];
+            o[x] = static_cast<scalar_t>(acc * scale);
+          }
         }
         continue;
       }
       const int64_t warped_offset = mode == kConcat ? C : 0;
       for (int64_t c = 0; c < C; ++c) {
-        if (mode == kConcat) std::memcpy(out_row(b, c, d, h), ref_b + c * HW, W * sizeof(scalar_t));
-        const scalar_t* s = src_b + c * HsWs;
+        if (mode == kConcat) {
+          std::memcpy(out_row(b, c, d, h), ref_p + (b * C + c) * HW + h * W, W * sizeof(scalar_t));
+        }
         scalar_t* o = out_row(b, warped_offset + c, d, h);
-        for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(sample(s, Ws, taps[x]));
+        for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(tile[x * C + c]);
       }
     }
   });
 }
 
 // Backward. Each task owns whole channels (b,c) of grad_ref and grad_src, so the scatter through
-// the taps needs no atomics; the channels are split into one block per thread, and each task
+// the taps needs no atomics: the B*C channels are split into one block per thread, and each task
 // computes the taps of one row at a time for its block (the projections are computed once per
-// thread rather than once in all: a small cost next to the C/threads channels they serve).
-// acc_ref (B,C,H,W; undefined for warp) and acc_src (B,C,Hs,Ws) are zeroed opmath accumulators.
+// thread rather than once in all: a small cost next to the C/threads channels they serve). A task
+// scatters into its own channels-last accumulator of its channels, copied out at the end.
+// src_cl: (B,Hs,Ws,C) opmath. acc_ref (B,C,H,W; undefined for warp) and acc_src (B,C,Hs,Ws):
+// zeroed opmath accumulators.
 template <typename scalar_t>
-void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref, const at::Tensor& src,
-                                 const at::Tensor& proj, const at::Tensor& depths, int64_t mode,
-                                 int64_t groups, at::Tensor& acc_ref, at::Tensor& acc_src) {
+void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
+                                 const at::Tensor& src_cl, const at::Tensor& proj,
+                                 const at::Tensor& depths, int64_t mode, int64_t groups,
+                                 at::Tensor& acc_ref, at::Tensor& acc_src) {
   using opmath_t = at::opmath_type<scalar_t>;
   const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
-  const int64_t Hs = src.size(2), Ws = src.size(3), D = depths.size(1);
+  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = depths.size(1);
   const int64_t Cout = grad.size(1), Cg = C / groups;
   const int64_t HW = H * W, HsWs = Hs * Ws;
   const scalar_t* grad_p = grad.const_data_ptr<scalar_t>();
   const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
-  const scalar_t* src_p = src.const_data_ptr<scalar_t>();
+  const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
   const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
   opmath_t* acc_ref_p = mode == kWarp ? nullptr : acc_ref.mutable_data_ptr<opmath_t>();
@@ -221,44 +256,58 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref, 
   const int64_t grain = (channels + at::get_num_threads() - 1) / at::get_num_threads();
   at::parallel_for(0, channels, grain, [&](int64_t begin, int64_t end) {
     std::vector<BilinearTaps<opmath_t>> taps(W);
+    std::vector<opmath_t> acc, gtile, warped;
     for (int64_t b = begin / C; b * C < end; ++b) {
-      const int64_t c_begin = std::max(begin, b * C) - b * C, c_end = std::min(end, (b + 1) * C) - b * C;
+      // This task's channels [c0, c0 + n) of batch b.
+      const int64_t c0 = std::max(begin, b * C) - b * C, n = std::min(end, (b + 1) * C) - b * C - c0;
+      acc.assign(HsWs * n, opmath_t(0));  // (Hs,Ws,n)
+      gtile.resize(W * n);                // (W,n): gradient of the warped row
+      if (mode == kCorrelation) warped.resize(n);
+      const opmath_t* src_b = src_p + b * HsWs * C + c0;
       for (int64_t d = 0; d < D; ++d) {
         for (int64_t h = 0; h < H; ++h) {
           row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
-          for (int64_t c = c_begin; c < c_end; ++c) {
+          for (int64_t j = 0; j < n; ++j) {
+            const int64_t c = c0 + j;
             // The gradient of the warped channel c: concat grad[C+c], warp grad[c],
-            // correlation grad[c / Cg].
+            // correlation grad[c / Cg] / Cg.
             const scalar_t* g = grad_row(b, mode == kConcat ? C + c : mode == kWarp ? c : c / Cg, d, h);
-            opmath_t* gs = acc_src_p + (b * C + c) * HsWs;
-            if (mode == kWarp) {
-              for (int64_t x = 0; x < W; ++x) scatter(gs, Ws, taps[x], static_cast<opmath_t>(g[x]));
-              continue;
-            }
-            opmath_t* gr = acc_ref_p + (b * C + c) * HW + h * W;
+            for (int64_t x = 0; x < W; ++x) gtile[x * n + j] = static_cast<opmath_t>(g[x]) * scale;
             if (mode == kConcat) {
-              // out[c] = ref[c] for every plane: grad_ref[c] = sum_d grad[c, d].
+              // out[c] = ref[c] on every plane: grad_ref[c] = sum_d grad[c, d].
+              opmath_t* gr = acc_ref_p + (b * C + c) * HW + h * W;
               const scalar_t* g_ref = grad_row(b, c, d, h);
-              for (int64_t x = 0; x < W; ++x) {
-                gr[x] += static_cast<opmath_t>(g_ref[x]);
-                scatter(gs, Ws, taps[x], static_cast<opmath_t>(g[x]));
+              for (int64_t x = 0; x < W; ++x) gr[x] += static_cast<opmath_t>(g_ref[x]);
+            }
+          }
+          for (int64_t x = 0; x < W; ++x) {
+            if (no_sample(taps[x])) continue;
+            opmath_t* gt = gtile.data() + x * n;
+            if (mode == kCorrelation) {
+              // out[g] = mean over the group's channels of ref[c] * warped[c]:
+              // grad_ref[c] = grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
+              sample_channels(src_b, C, Ws, n, taps[x], warped.data());
+              for (int64_t j = 0; j < n; ++j) {
+                const int64_t offset = (b * C + c0 + j) * HW + h * W + x;
+                acc_ref_p[offset] += gt[j] * warped[j];
+                gt[j] *= static_cast<opmath_t>(ref_p[offset]);
               }
-              continue;
             }
-            // out[g] = mean over the group's channels of ref[c] * warped[c]:
-            // grad_ref[c] += grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
-            const scalar_t* r = ref_p + (b * C + c) * HW + h * W;
-            const scalar_t* s = src_p + (b * C + c) * HsWs;
-            for (int64_t x = 0; x < W; ++x) {
-              const opmath_t gx = static_cast<opmath_t>(g[x]) * scale;
-              gr[x] += gx * sample(s, Ws, taps[x]);
-              scatter(gs, Ws, taps[x], gx * static_cast<opmath_t>(r[x]));
-            }
+            scatter_channels(acc.data(), Ws, n, taps[x], gt);
           }
         }
       }
+      for (int64_t j = 0; j < n; ++j) {
+        opmath_t* out = acc_src_p + (b * C + c0 + j) * HsWs;
+        for (int64_t i = 0; i < HsWs; ++i) out[i] = acc[i * n + j];
+      }
     }
   });
+}
+
+// The source channels-last in opmath, (B,Hs,Ws,C), as the kernels read it.
+at::Tensor channels_last(const at::Tensor& x, at::ScalarType opmath) {
+  return x.to(opmath).permute({0, 2, 3, 1}).contiguous();
 }
 
 at::Tensor plane_sweep_volume_cpu(const at::Tensor& ref_in, const at::Tensor& src_in,
@@ -276,10 +325,12 @@ at::Tensor plane_sweep_volume_cpu(const at::Tensor& ref_in, const at::Tensor& sr
   const auto opmath = opmath_dtype(ref.scalar_type());
   const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
   const auto depths = depths_in.to(opmath).contiguous();
+  const auto src_cl = channels_last(src, opmath);
+  const auto ref_cl = mode == kCorrelation ? channels_last(ref, opmath) : at::Tensor();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
                                   "plane_sweep_volume_cpu", [&] {
-                                    plane_sweep_forward_kernel<scalar_t>(ref, src, proj, depths,
-                                                                         mode, groups, out);
+                                    plane_sweep_forward_kernel<scalar_t>(ref, ref_cl, src_cl, proj,
+                                                                         depths, mode, groups, out);
                                   });
   return out;
 }
@@ -314,8 +365,8 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
                                   "plane_sweep_volume_backward_cpu", [&] {
                                     plane_sweep_backward_kernel<scalar_t>(
-                                        grad, ref, src, proj, depths, mode, groups, acc_ref,
-                                        acc_src);
+                                        grad, ref, channels_last(src, opmath), proj, depths, mode,
+                                        groups, acc_ref, acc_src);
                                   });
   // Crop the padding of a source smaller than 2x2 (sampling_source); cast half/bf16 back.
   auto grad_src = acc_src.narrow(2, 0, src_in.size(2)).narrow(3, 0, src_in.size(3))
