@@ -80,23 +80,29 @@ inline void project_taps(const T* P, T u, T v, T w, int64_t Hs, int64_t Ws, Bili
 template <typename T>
 struct InverseDepths {
   const T* depths;
-  int64_t D, H, W;
+  int64_t D, HW;
   bool per_pixel;
 
-  inline T at(int64_t b, int64_t d, int64_t h, int64_t x) const {
-    const T z = per_pixel ? depths[((b * D + d) * H + h) * W + x] : depths[b * D + d];
-    return T(1) / z;
+  inline T at(int64_t b, int64_t d, int64_t p) const {
+    return T(1) / (per_pixel ? depths[(b * D + d) * HW + p] : depths[b * D + d]);
   }
 };
 
-// Taps of the W pixels of reference row h, plane d, batch b.
+// Taps of the reference pixels [p0, p0 + n) (flat, row-major in a row of W) of plane d, batch b.
+// The kernels work on such spans of a plane, so that every channel's rows of the volume and of
+// its gradient are read and written in long contiguous runs.
 template <typename T>
-inline void row_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t d, int64_t h,
-                     int64_t W, int64_t Hs, int64_t Ws, BilinearTaps<T>* taps) {
-  const T v = static_cast<T>(h);
-  for (int64_t x = 0; x < W; ++x) {
-    project_taps(P, static_cast<T>(x), v, inv.at(b, d, h, x), Hs, Ws, taps[x]);
+inline void span_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t d, int64_t p0,
+                      int64_t n, int64_t W, int64_t Hs, int64_t Ws, BilinearTaps<T>* taps) {
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t p = p0 + i, v = p / W;
+    project_taps(P, static_cast<T>(p - v * W), static_cast<T>(v), inv.at(b, d, p), Hs, Ws, taps[i]);
   }
+}
+
+// Pixels per span: a (span, channels) tile of about 16 KiB (float), which stays in L1.
+inline int64_t span_length(int64_t channels, int64_t HW) {
+  return std::max<int64_t>(1, std::min<int64_t>(HW, std::max<int64_t>(64, 4096 / std::max<int64_t>(1, channels))));
 }
 
 // No tap inside the source image (outside it, or at or behind the source camera).
@@ -154,8 +160,8 @@ at::Tensor sampling_source(const at::Tensor& src) {
   return padded;
 }
 
-// Forward, parallel over output rows (b,d,h): the taps of the row's W pixels, the warped row of
-// all channels as a (W,C) tile, then one contiguous output row per channel.
+// Forward, parallel over spans of pixels of every plane (b,d): the taps of the span, the warped
+// span of all channels as a (span,C) tile, then one contiguous run of the output per channel.
 // src_cl: (B,Hs,Ws,C) opmath; ref_cl: (B,H,W,C) opmath for correlation, else undefined.
 template <typename scalar_t>
 void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
@@ -171,41 +177,43 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
   const opmath_t* ref_cl_p = mode == kCorrelation ? ref_cl.const_data_ptr<opmath_t>() : nullptr;
   const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
-  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
+  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, HW, depths.dim() == 4};
   scalar_t* out_p = out.mutable_data_ptr<scalar_t>();
-  // Output row (b, c, d, h) of W values.
-  auto out_row = [&](int64_t b, int64_t c, int64_t d, int64_t h) {
-    return out_p + (((b * Cout + c) * D + d) * H + h) * W;
+  // Output plane (b, c, d) of HW values.
+  auto out_plane = [&](int64_t b, int64_t c, int64_t d) {
+    return out_p + ((b * Cout + c) * D + d) * HW;
   };
   const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(Cg);
+  const int64_t L = span_length(C, HW), spans = (HW + L - 1) / L;
 
-  const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, W * C));
-  at::parallel_for(0, B * D * H, grain, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTaps<opmath_t>> taps(W);
-    std::vector<opmath_t> tile(W * C);  // (W,C) warped row
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
-      row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
+  const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, L * C));
+  at::parallel_for(0, B * D * spans, grain, [&](int64_t begin, int64_t end) {
+    std::vector<BilinearTaps<opmath_t>> taps(L);
+    std::vector<opmath_t> tile(L * C);  // (L,C) warped span
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t b = task / (D * spans), d = (task / spans) % D, p0 = (task % spans) * L;
+      const int64_t n = std::min(L, HW - p0);
+      span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps.data());
       const opmath_t* src_b = src_p + b * HsWs * C;
-      for (int64_t x = 0; x < W; ++x) {
-        opmath_t* t = tile.data() + x * C;
-        if (no_sample(taps[x])) {
+      for (int64_t i = 0; i < n; ++i) {
+        opmath_t* t = tile.data() + i * C;
+        if (no_sample(taps[i])) {
           std::fill(t, t + C, opmath_t(0));
         } else {
-          sample_channels(src_b, C, Ws, C, taps[x], t);
+          sample_channels(src_b, C, Ws, C, taps[i], t);
         }
       }
       if (mode == kCorrelation) {
         // Per group, the mean over its C/G channels of ref * warped.
-        const opmath_t* r = ref_cl_p + (b * HW + h * W) * C;
-        for (int64_t i = 0; i < W * C; ++i) tile[i] *= r[i];
+        const opmath_t* r = ref_cl_p + (b * HW + p0) * C;
+        for (int64_t i = 0; i < n * C; ++i) tile[i] *= r[i];
         for (int64_t g = 0; g < groups; ++g) {
-          scalar_t* o = out_row(b, g, d, h);
-          for (int64_t x = 0; x < W; ++x) {
-            const opmath_t* t = tile.data() + x * C + g * Cg;
+          scalar_t* o = out_plane(b, g, d) + p0;
+          for (int64_t i = 0; i < n; ++i) {
+            const opmath_t* t = tile.data() + i * C + g * Cg;
             opmath_t acc = 0;
             for (int64_t c = 0; c < Cg; ++c) acc += t[c];
-            o[x] = static_cast<scalar_t>(acc * scale);
+            o[i] = static_cast<scalar_t>(acc * scale);
           }
         }
         continue;
@@ -213,22 +221,22 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
       const int64_t warped_offset = mode == kConcat ? C : 0;
       for (int64_t c = 0; c < C; ++c) {
         if (mode == kConcat) {
-          std::memcpy(out_row(b, c, d, h), ref_p + (b * C + c) * HW + h * W, W * sizeof(scalar_t));
+          std::memcpy(out_plane(b, c, d) + p0, ref_p + (b * C + c) * HW + p0, n * sizeof(scalar_t));
         }
-        scalar_t* o = out_row(b, warped_offset + c, d, h);
-        for (int64_t x = 0; x < W; ++x) o[x] = static_cast<scalar_t>(tile[x * C + c]);
+        scalar_t* o = out_plane(b, warped_offset + c, d) + p0;
+        for (int64_t i = 0; i < n; ++i) o[i] = static_cast<scalar_t>(tile[i * C + c]);
       }
     }
   });
 }
 
-// Backward. Each task owns whole channels (b,c) of grad_ref and grad_src, so the scatter through
-// the taps needs no atomics: the B*C channels are split into one block per thread, and each task
-// computes the taps of one row at a time for its block (the projections are computed once per
-// thread rather than once in all: a small cost next to the C/threads channels they serve). A task
-// scatters into its own channels-last accumulator of its channels, copied out at the end.
-// src_cl: (B,Hs,Ws,C) opmath. acc_ref (B,C,H,W; undefined for warp) and acc_src (B,C,Hs,Ws):
-// zeroed opmath accumulators.
+// Backward to src (and, for correlation, to ref). Each task owns whole channels (b,c) of the
+// accumulators, so the scatter through the taps needs no atomics: the B*C channels are split into
+// one block per thread, and each task computes the taps span by span for its block (the
+// projections are computed once per thread rather than once in all: a small cost next to the
+// C/threads channels they serve). A task scatters into a channels-last accumulator of its own
+// channels, copied out at the end. src_cl: (B,Hs,Ws,C) opmath. acc_ref (B,C,H,W; correlation
+// only) and acc_src (B,C,Hs,Ws): zeroed opmath accumulators.
 template <typename scalar_t>
 void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
                                  const at::Tensor& src_cl, const at::Tensor& proj,
@@ -243,63 +251,61 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
   const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
   const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
-  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, H, W, depths.dim() == 4};
-  opmath_t* acc_ref_p = mode == kWarp ? nullptr : acc_ref.mutable_data_ptr<opmath_t>();
+  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, HW, depths.dim() == 4};
+  opmath_t* acc_ref_p = mode == kCorrelation ? acc_ref.mutable_data_ptr<opmath_t>() : nullptr;
   opmath_t* acc_src_p = acc_src.mutable_data_ptr<opmath_t>();
   const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(mode == kCorrelation ? Cg : 1);
-  // Row (b, c, d, h) of grad.
-  auto grad_row = [&](int64_t b, int64_t c, int64_t d, int64_t h) {
-    return grad_p + (((b * Cout + c) * D + d) * H + h) * W;
+  // Plane (b, c, d) of grad.
+  auto grad_plane = [&](int64_t b, int64_t c, int64_t d) {
+    return grad_p + ((b * Cout + c) * D + d) * HW;
   };
 
   const int64_t channels = B * C;
   const int64_t grain = (channels + at::get_num_threads() - 1) / at::get_num_threads();
   at::parallel_for(0, channels, grain, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTaps<opmath_t>> taps(W);
+    std::vector<BilinearTaps<opmath_t>> taps;
     std::vector<opmath_t> acc, gtile, warped;
     for (int64_t b = begin / C; b * C < end; ++b) {
-      // This task's channels [c0, c0 + n) of batch b.
-      const int64_t c0 = std::max(begin, b * C) - b * C, n = std::min(end, (b + 1) * C) - b * C - c0;
-      acc.assign(HsWs * n, opmath_t(0));  // (Hs,Ws,n)
-      gtile.resize(W * n);                // (W,n): gradient of the warped row
-      if (mode == kCorrelation) warped.resize(n);
+      // This task's channels [c0, c0 + nc) of batch b.
+      const int64_t c0 = std::max(begin, b * C) - b * C;
+      const int64_t nc = std::min(end, (b + 1) * C) - b * C - c0;
+      const int64_t L = span_length(nc, HW);
+      taps.resize(L);
+      gtile.resize(L * nc);                // (L,nc): gradient of the warped span
+      acc.assign(HsWs * nc, opmath_t(0));  // (Hs,Ws,nc)
+      if (mode == kCorrelation) warped.resize(nc);
       const opmath_t* src_b = src_p + b * HsWs * C + c0;
       for (int64_t d = 0; d < D; ++d) {
-        for (int64_t h = 0; h < H; ++h) {
-          row_taps(proj_p + 12 * b, inv, b, d, h, W, Hs, Ws, taps.data());
-          for (int64_t j = 0; j < n; ++j) {
-            const int64_t c = c0 + j;
+        for (int64_t p0 = 0; p0 < HW; p0 += L) {
+          const int64_t n = std::min(L, HW - p0);
+          span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps.data());
+          for (int64_t j = 0; j < nc; ++j) {
             // The gradient of the warped channel c: concat grad[C+c], warp grad[c],
             // correlation grad[c / Cg] / Cg.
-            const scalar_t* g = grad_row(b, mode == kConcat ? C + c : mode == kWarp ? c : c / Cg, d, h);
-            for (int64_t x = 0; x < W; ++x) gtile[x * n + j] = static_cast<opmath_t>(g[x]) * scale;
-            if (mode == kConcat) {
-              // out[c] = ref[c] on every plane: grad_ref[c] = sum_d grad[c, d].
-              opmath_t* gr = acc_ref_p + (b * C + c) * HW + h * W;
-              const scalar_t* g_ref = grad_row(b, c, d, h);
-              for (int64_t x = 0; x < W; ++x) gr[x] += static_cast<opmath_t>(g_ref[x]);
-            }
+            const int64_t c = c0 + j;
+            const scalar_t* g = grad_plane(b, mode == kConcat ? C + c : mode == kWarp ? c : c / Cg, d) + p0;
+            for (int64_t i = 0; i < n; ++i) gtile[i * nc + j] = static_cast<opmath_t>(g[i]) * scale;
           }
-          for (int64_t x = 0; x < W; ++x) {
-            if (no_sample(taps[x])) continue;
-            opmath_t* gt = gtile.data() + x * n;
+          for (int64_t i = 0; i < n; ++i) {
+            if (no_sample(taps[i])) continue;
+            opmath_t* gt = gtile.data() + i * nc;
             if (mode == kCorrelation) {
               // out[g] = mean over the group's channels of ref[c] * warped[c]:
               // grad_ref[c] = grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
-              sample_channels(src_b, C, Ws, n, taps[x], warped.data());
-              for (int64_t j = 0; j < n; ++j) {
-                const int64_t offset = (b * C + c0 + j) * HW + h * W + x;
+              sample_channels(src_b, C, Ws, nc, taps[i], warped.data());
+              for (int64_t j = 0; j < nc; ++j) {
+                const int64_t offset = (b * C + c0 + j) * HW + p0 + i;
                 acc_ref_p[offset] += gt[j] * warped[j];
                 gt[j] *= static_cast<opmath_t>(ref_p[offset]);
               }
             }
-            scatter_channels(acc.data(), Ws, n, taps[x], gt);
+            scatter_channels(acc.data(), Ws, nc, taps[i], gt);
           }
         }
       }
-      for (int64_t j = 0; j < n; ++j) {
+      for (int64_t j = 0; j < nc; ++j) {
         opmath_t* out = acc_src_p + (b * C + c0 + j) * HsWs;
-        for (int64_t i = 0; i < HsWs; ++i) out[i] = acc[i * n + j];
+        for (int64_t i = 0; i < HsWs; ++i) out[i] = acc[i * nc + j];
       }
     }
   });
@@ -360,7 +366,7 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   const auto depths = depths_in.to(opmath).contiguous();
   // Accumulators in opmath; for float and double they are the gradients themselves.
   const auto acc_options = ref.options().dtype(opmath);
-  at::Tensor acc_ref = mode == kWarp ? at::Tensor() : at::zeros(ref.sizes(), acc_options);
+  at::Tensor acc_ref = mode == kCorrelation ? at::zeros(ref.sizes(), acc_options) : at::Tensor();
   at::Tensor acc_src = at::zeros(src.sizes(), acc_options);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
                                   "plane_sweep_volume_backward_cpu", [&] {
@@ -371,8 +377,15 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   // Crop the padding of a source smaller than 2x2 (sampling_source); cast half/bf16 back.
   auto grad_src = acc_src.narrow(2, 0, src_in.size(2)).narrow(3, 0, src_in.size(3))
                       .to(src_in.scalar_type()).contiguous();
-  auto grad_ref = mode == kWarp ? at::zeros(ref_in.sizes(), ref_in.options())
-                                : acc_ref.to(ref_in.scalar_type());
+  at::Tensor grad_ref;
+  if (mode == kConcat) {
+    // out[:, :C] = ref on every plane: grad_ref = sum over D of grad[:, :C], a streaming reduction.
+    grad_ref = at::sum(grad.narrow(1, 0, C), {2}, false, opmath).to(ref_in.scalar_type());
+  } else if (mode == kWarp) {
+    grad_ref = at::zeros(ref_in.sizes(), ref_in.options());
+  } else {
+    grad_ref = acc_ref.to(ref_in.scalar_type());
+  }
   return {grad_ref, grad_src};
 }
 
