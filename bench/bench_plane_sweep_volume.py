@@ -48,26 +48,39 @@ def make_inputs(size: Sequence[int], device, dtype, seed: int = 0, mindepth: flo
             depths.to(device))
 
 
-def _time(fn: Callable[[], None], device: torch.device, warmup: int, iters: int) -> float:
-    """Median milliseconds of fn over iters runs after warmup runs."""
+def _time(fns: Sequence[Callable[[], None]], device: torch.device, warmup: int,
+          iters: int) -> Tuple[List[float], List[Optional[float]]]:
+    """Median milliseconds of each fn over iters runs after warmup runs: wall time, and on CPU
+    also the process CPU time (all threads, user + system), which other jobs on the same cores
+    do not inflate.
+
+    The functions take turns within every iteration, so that a machine whose load changes during
+    the run slows them alike and their ratio stays meaningful.
+    """
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns:
+            fn()
+    wall: List[List[float]] = [[] for _ in fns]
+    cpu: List[List[float]] = [[] for _ in fns]
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-        for _ in range(iters):
-            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            stop.record()
-            stop.synchronize()
-            times.append(start.elapsed_time(stop))
-    else:
-        for _ in range(iters):
-            t0 = time.perf_counter()
-            fn()
-            times.append(1e3 * (time.perf_counter() - t0))
-    return statistics.median(times)
+    for _ in range(iters):
+        for i, fn in enumerate(fns):
+            if device.type == "cuda":
+                start = torch.cuda.Event(enable_timing=True)
+                stop = torch.cuda.Event(enable_timing=True)
+                start.record()
+                fn()
+                stop.record()
+                stop.synchronize()
+                wall[i].append(start.elapsed_time(stop))
+            else:
+                t0, c0 = time.perf_counter(), time.process_time()
+                fn()
+                wall[i].append(1e3 * (time.perf_counter() - t0))
+                cpu[i].append(1e3 * (time.process_time() - c0))
+    return ([statistics.median(t) for t in wall],
+            [statistics.median(t) if t else None for t in cpu])
 
 
 def _peak_mb(fn: Callable[[], None], device: torch.device) -> Optional[float]:
@@ -89,7 +102,8 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
 
     Each row: op, mode (with the groups of correlation), size "BxCxDxHxW", dtype, pass ("fwd" or
     "fwd+bwd"), kernel_ms, reference_ms, ratio (reference / kernel: how many times faster the
-    kernel is) and, on CUDA, kernel_peak_mb / reference_peak_mb above the inputs.
+    kernel is); on CPU kernel_cpu_ms / reference_cpu_ms (process CPU time, all threads), on CUDA
+    kernel_peak_mb / reference_peak_mb above the inputs.
     """
     device = torch.device(device)
     rows = []
@@ -118,8 +132,8 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
                     step(reference.plane_sweep_volume)
 
                 with torch.set_grad_enabled(backward):
-                    kernel_ms = _time(kernel, device, warmup, iters)
-                    reference_ms = _time(ref_op, device, warmup, iters)
+                    (kernel_ms, reference_ms), (kernel_cpu, reference_cpu) = _time(
+                        (kernel, ref_op), device, warmup, iters)
                     kernel_mb = _peak_mb(kernel, device)
                     reference_mb = _peak_mb(ref_op, device)
                 rows.append(dict(
@@ -127,7 +141,8 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
                     mode=mode if mode != "correlation" else f"correlation(G={groups})",
                     size="x".join(map(str, size)), dtype=str(dtype).replace("torch.", ""),
                     **{"pass": pass_name}, kernel_ms=kernel_ms, reference_ms=reference_ms,
-                    ratio=reference_ms / kernel_ms, kernel_peak_mb=kernel_mb,
+                    ratio=reference_ms / kernel_ms, kernel_cpu_ms=kernel_cpu,
+                    reference_cpu_ms=reference_cpu, kernel_peak_mb=kernel_mb,
                     reference_peak_mb=reference_mb))
     return rows
 
@@ -141,8 +156,9 @@ def device_name(device) -> str:
 
 def format_rows(rows: Sequence[Dict]) -> str:
     head = ["op", "mode", "size", "dtype", "pass", "kernel_ms", "reference_ms", "ratio"]
-    cuda = any(r["kernel_peak_mb"] is not None for r in rows)
-    if cuda:
+    if any(r["kernel_cpu_ms"] is not None for r in rows):
+        head += ["kernel_cpu_ms", "reference_cpu_ms"]
+    if any(r["kernel_peak_mb"] is not None for r in rows):
         head += ["kernel_peak_mb", "reference_peak_mb"]
 
     def cell(v):

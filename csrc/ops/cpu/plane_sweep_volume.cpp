@@ -3,9 +3,9 @@
 // A reference pixel (u,v) at inverse depth w lands at q = M (u,v,1) + w m in the source image
 // (plane_sweep_projection), x = q0/q2, y = q1/q2, and src is sampled there bilinearly with zero
 // padding, pixel centres at integer coordinates (grid_sample, align_corners=False, on
-// (2x+1)/Ws - 1). Neither pass keeps a sampling grid for the whole volume: the forward computes
-// the taps of one row of W pixels and streams over the channels, the backward computes the taps
-// of one plane at a time.
+// (2x+1)/Ws - 1). Neither pass keeps a sampling grid: both compute the taps of a span of a few
+// hundred pixels of one plane and use them for all channels, reading the source channels-last.
+// The backward scatters through the taps without atomics, each thread owning whole channels.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -364,7 +364,7 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   const auto opmath = opmath_dtype(ref.scalar_type());
   const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
   const auto depths = depths_in.to(opmath).contiguous();
-  // Accumulators in opmath; for float and double they are the gradients themselves.
+  // Accumulators in opmath (for float and double, .to() below returns them as the gradients).
   const auto acc_options = ref.options().dtype(opmath);
   at::Tensor acc_ref = mode == kCorrelation ? at::zeros(ref.sizes(), acc_options) : at::Tensor();
   at::Tensor acc_src = at::zeros(src.sizes(), acc_options);
