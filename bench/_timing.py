@@ -72,13 +72,14 @@ def device_name(device) -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
 
 
-def format_rows(rows: Sequence[Dict]) -> str:
+def format_rows(rows: Sequence[Dict], extra: Sequence[str] = ()) -> str:
     head = COLUMNS + (CUDA_COLUMNS if any(r["peak_mb"] is not None for r in rows) else [])
+    head += [c for c in extra if c not in head]
 
     def cell(v):
         return f"{v:.3f}" if isinstance(v, float) else str(v)
 
-    table = [head] + [[cell(r[h]) for h in head] for r in rows]
+    table = [head] + [[cell(r.get(h, "")) for h in head] for r in rows]
     widths = [max(len(line[i]) for line in table) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in table)
 
