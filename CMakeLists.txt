@@ -76,12 +76,18 @@ if(_nassd_cuda)
   enable_language(CUDA)
   set(_nassd_cuda_archs "${CMAKE_CUDA_ARCHITECTURES}")
   set(_nassd_cuda_flags "${CMAKE_CUDA_FLAGS}")
+  # Caffe2's cuda.cmake warns about a set CMAKE_CUDA_ARCHITECTURES, sets it OFF and appends its own
+  # -gencode flags (from TORCH_CUDA_ARCH_LIST or a default list) to CMAKE_CUDA_FLAGS.
+  unset(CMAKE_CUDA_ARCHITECTURES)
 endif()
 
 find_package(Torch REQUIRED CONFIG)
 find_package(pybind11 CONFIG REQUIRED)
 
 if(_nassd_cuda)
+  # TorchConfig links NVRTC, which these kernels do not use; a toolkit without it (a minimal
+  # nvcc + cudart install) leaves CUDA_nvrtc_LIBRARY-NOTFOUND in the list and stops generation.
+  list(FILTER TORCH_LIBRARIES EXCLUDE REGEX "-NOTFOUND$")
   set(CMAKE_CUDA_ARCHITECTURES "${_nassd_cuda_archs}")
   set(CMAKE_CUDA_FLAGS "${_nassd_cuda_flags} --expt-relaxed-constexpr -lineinfo")
   message(STATUS "nassd: building CUDA kernels for ${CMAKE_CUDA_ARCHITECTURES}")
@@ -97,6 +103,14 @@ endif()
 # no libtorch_python.
 pybind11_add_module(_C MODULE ${NASSD_SOURCES})
 target_include_directories(_C PRIVATE csrc)
+# Compile with the C++ standard torch's headers ask for (TorchConfig records it on the torch target:
+# 20 for torch 2.13 and 2.14, whose headers use `requires`), never below 17.
+get_target_property(_nassd_torch_std torch CXX_STANDARD)
+if(NOT _nassd_torch_std OR _nassd_torch_std LESS 17)
+  set(_nassd_torch_std 17)
+endif()
+set_target_properties(_C PROPERTIES CXX_STANDARD ${_nassd_torch_std} CUDA_STANDARD ${_nassd_torch_std}
+                                    CUDA_STANDARD_REQUIRED ON)
 target_link_libraries(_C PRIVATE ${TORCH_LIBRARIES})
 find_package(OpenMP)
 if(OpenMP_CXX_FOUND)
