@@ -1,0 +1,188 @@
+"""``nassd demo``: synthesise scenes, train a small model briefly, evaluate it, draw pictures.
+
+The whole pipeline in a few minutes on a CPU: it writes random synthetic rooms (exact depth,
+normals and poses), scores the untrained model on the held-out scenes (and on a DeMoN folder
+with ``--demon-dir``), trains a narrow MVDNet for the time budget, scores it again, and writes
+``metrics.json`` (untrained and trained, side by side), ``pictures/`` (per test image:
+reference, depth, normals, error) and ``viz/`` (the diagnostics of ``nassd viz``).
+
+The model is the full architecture with small widths (feature_base 8, 32 planes) and a learning
+rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from .checkpoint import load_checkpoint, model_from_checkpoint
+from .config import TrainConfig, apply_overrides, parse_size
+from .data import write_synthetic_dataset
+from .datasets import ResizedDataset, build_dataset
+from .distributed import choose_device
+from .evaluate import EvalReport, evaluate_model, format_table, write_report
+from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png, tile
+from .train import build_model, train
+from .viz import draw_all
+
+DEMO_MODEL = {"model.num_planes": 32, "model.mindepth": 0.5, "model.feature_channels": 16,
+              "model.feature_base": 8, "model.feature_blocks": [1, 1, 1, 1],
+              "model.volume_channels": 8, "model.context_widths": [16] * 6,
+              "model.nnet_channels": 8, "model.nnet_widths": [16] * 6}
+# Metrics printed for the untrained and the trained model.
+SHOWN = ("abs_rel", "abs_diff", "rmse", "delta_1_25", "normal_mean", "normal_pct_30")
+
+
+def demo_config(data_dir: Path, out_dir: Path, steps: int, seed: int, device: str, ops: str,
+                time_budget: Optional[float]) -> TrainConfig:
+    return apply_overrides(TrainConfig(), {
+        **DEMO_MODEL, "data.dataset": "synthetic", "data.path": str(data_dir),
+        "data.num_sources": 2, "data.batch_size": 2, "data.jitter": False, "optim.lr": 1e-3,
+        "steps": steps, "seed": seed, "device": device, "ops": ops, "out_dir": str(out_dir),
+        "log_every": 5, "ckpt_every": max(steps, 1), "keep_last": 1, "time_budget": time_budget})
+
+
+def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int) -> None:
+    """Write the synthetic scenes unless the same ones are already there."""
+    marker = data_dir / "demo_data.json"
+    wanted = {"scenes": scenes, "size": list(size), "seed": seed, "views": 3}
+    if marker.is_file() and json.loads(marker.read_text()) == wanted:
+        return
+    write_synthetic_dataset(data_dir, scenes, 3, size[0], size[1], seed, test_fraction=0.25)
+    marker.write_text(json.dumps(wanted))
+
+
+def sample_pictures(out_dir: Path, name: str, limit: int):
+    """An ``on_prediction`` callback writing one picture tile per image (the first ``limit``)."""
+
+    def draw(i: int, sample: dict, output) -> None:
+        if i >= limit:
+            return
+        gt, depth = sample["depth"][0], output.final_depth[0, 0].float().cpu()
+        valid = gt > 0
+        vmin = float(gt[valid].min()) if valid.any() else None
+        vmax = float(gt[valid].max()) if valid.any() else None
+        error = torch.where(valid, (depth - gt).abs() / gt.clamp_min(1e-6), torch.nan)
+        pictures = [image_picture(sample["ref_image"]), depth_picture(gt, vmin, vmax, valid),
+                    depth_picture(depth, vmin, vmax), colorize(error, 0.0, 0.3)]
+        captions = ["reference", "GT depth", "predicted depth", "rel. error 0-30%"]
+        if output.final_normal is not None:
+            pictures.append(normal_picture(output.final_normal[0]))
+            captions.append("predicted normal")
+        if "normal" in sample:
+            pictures.append(normal_picture(sample["normal"]))
+            captions.append("GT normal")
+        save_png(out_dir / f"{name}_{i:03d}.png", tile(pictures, captions, columns=3, scale=2))
+
+    return draw
+
+
+def comparison(untrained: dict[str, EvalReport], trained: dict[str, EvalReport]) -> str:
+    """Untrained vs trained side by side, per data set."""
+    results = {}
+    for name in trained:
+        results[f"{name} untrained"] = untrained[name].summary.get("all", {})
+        results[f"{name} trained"] = trained[name].summary.get("all", {})
+    return format_table(results, SHOWN, "model")
+
+
+def improved(before: dict, after: dict) -> bool:
+    """Whether the trained depth is better than the untrained one on Abs Rel."""
+    return after.get("abs_rel", float("inf")) < before.get("abs_rel", float("inf"))
+
+
+def add_demo_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "demo", help="synthesise scenes, train briefly, evaluate, write pictures (CPU minutes)",
+        description="Generate synthetic scenes, train a small model for --budget-seconds, and "
+                    "compare it with the untrained model on held-out scenes (and a DeMoN folder "
+                    "with --demon-dir). Writes metrics.json and pictures/ into --out-dir.")
+    parser.add_argument("--out-dir", type=Path, default=Path("nassd_demo"),
+                        help="output folder (default ./nassd_demo)")
+    parser.add_argument("--budget-seconds", type=float, default=180.0,
+                        help="time for the whole demo (default 180)")
+    parser.add_argument("--steps", type=int, default=100000,
+                        help="most training steps (the budget usually stops it first)")
+    parser.add_argument("--scenes", type=int, default=24, help="synthetic scenes (25%% test)")
+    parser.add_argument("--size", type=parse_size, default=(64, 96),
+                        help="image size HxW, multiples of 4 (default 64x96)")
+    parser.add_argument("--demon-dir", type=Path,
+                        help="also evaluate on this DeMoN-layout folder, resized to --size")
+    parser.add_argument("--pictures", type=int, default=4, help="pictures per data set")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
+    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
+                        help="nassd_ext kernels (default) or the pure-torch references")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(func=run_demo)
+    return parser
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    out_dir, progress = args.out_dir, not args.no_progress
+    data_dir = out_dir / "data"
+    make_data(data_dir, args.scenes, args.size, args.seed)
+    print(f"synthetic scenes in {data_dir} ({time.perf_counter() - start:.0f} s)")
+    shutil.rmtree(out_dir / "run", ignore_errors=True)  # the demo's own run of last time
+    config = demo_config(data_dir, out_dir / "run", args.steps, args.seed, args.device,
+                         args.ops, None)
+    device = choose_device(args.device)
+    mindepth = config.model.mindepth
+    depth_range = (mindepth, mindepth * config.model.num_planes)
+    datasets = {"synthetic": ResizedDataset(build_dataset("synthetic", data_dir, "test", 2),
+                                            tuple(args.size))}
+    if args.demon_dir is not None:
+        datasets["demon"] = ResizedDataset(build_dataset("demon", args.demon_dir, "test", None),
+                                           tuple(args.size))
+
+    def evaluate_all(model, label: str, draw: bool) -> dict[str, EvalReport]:
+        reports = {}
+        for name, dataset in datasets.items():
+            callback = (sample_pictures(out_dir / "pictures", name, args.pictures)
+                        if draw else None)
+            reports[name] = evaluate_model(model, dataset, device, depth_range, progress=progress,
+                                           desc=f"{label} {name}", on_prediction=callback,
+                                           batch_size=4)
+        return reports
+
+    untrained_model = build_model(config).to(device)
+    eval_start = time.perf_counter()
+    untrained = evaluate_all(untrained_model, "untrained", draw=False)
+    eval_seconds = time.perf_counter() - eval_start
+    # Keep time for the second evaluation (with pictures) and for loading the checkpoint.
+    budget = args.budget_seconds - (time.perf_counter() - start) - 1.5 * eval_seconds - 5
+    if budget <= 0:
+        raise ValueError(f"--budget-seconds {args.budget_seconds:g} leaves no time to train "
+                         f"(evaluation alone takes {eval_seconds:.0f} s)")
+    print(f"training for up to {budget:.0f} s ({args.steps} steps at most)")
+    result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
+    model, _ = model_from_checkpoint(load_checkpoint(result.checkpoint), ops=args.ops,
+                                     path=result.checkpoint)
+    trained = evaluate_all(model.to(device), "trained", draw=True)
+    draw_all(model, datasets["synthetic"][0], out_dir / "viz", device, args.ops)
+
+    print(f"\ntrained {result.step} steps (batch {config.data.batch_size}); "
+          f"first loss {result.losses[0]:.3f}, last {result.losses[-1]:.3f}\n")
+    print(comparison(untrained, trained))
+    verdicts = {name: improved(untrained[name].summary.get("all", {}),
+                               trained[name].summary.get("all", {})) for name in trained}
+    for name, better in verdicts.items():
+        print(f"{name}: the trained model is {'better' if better else 'NOT better'} than the "
+              f"untrained one on Abs Rel")
+    summaries = {f"{name}/{state}": reports[name].summary
+                 for name in trained for state, reports in (("untrained", untrained),
+                                                            ("trained", trained))}
+    rows = {f"{name}/trained": trained[name].rows for name in trained}
+    json_path, _ = write_report(out_dir, summaries, rows, {
+        "steps": result.step, "seconds": time.perf_counter() - start,
+        "improved": verdicts, "checkpoint": str(result.checkpoint), "device": str(device)})
+    print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
+          f"{out_dir / 'pictures'}; checkpoint: {result.checkpoint}")
+    return 0

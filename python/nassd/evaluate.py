@@ -1,0 +1,247 @@
+"""``nassd evaluate``: the paper's depth, normal and disparity metrics of a model on data sets.
+
+Per image, the depth is scored where the ground truth lies in the model's sweep range
+``[mindepth, D * mindepth]`` (DPSNet's protocol), normals where the ground truth has a normal,
+and for rectified stereo (SceneFlow, KITTI) the disparity ``f b / z`` too. Where a sample has
+region labels, every metric is also computed on its planar and its textureless pixels.
+Results: a printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import torch
+from tqdm import tqdm
+
+from .config import parse_size
+from .data import LABEL_PLANAR, LABEL_TEXTURELESS
+from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
+                      depth_metrics, disparity_metrics, normal_angles, normal_metrics)
+from .precision import autocast
+
+REGIONS = {"planar": LABEL_PLANAR, "textureless": LABEL_TEXTURELESS}
+
+
+@dataclass
+class EvalReport:
+    """``summary[group][key]`` (group: "all", "planar", "textureless") and per-image rows."""
+
+    summary: dict = field(default_factory=dict)
+    rows: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def run_model(model, batch: dict, amp: str = "none", return_probability: bool = False):
+    """The model's output on a collated batch (already on the model's device), no gradients."""
+    device = batch["ref_image"].device
+    with torch.no_grad(), autocast(device, amp):
+        return model(batch["ref_image"], batch["src_images"], batch["K"], batch["src_T_ref"],
+                     return_probability=return_probability)
+
+
+def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: dict,
+                 depth_range: tuple[float, float], stereo: bool = False) -> dict:
+    """Per-group metrics of one image: ``{group: (values, angles or None)}``.
+
+    Args:
+        depth: (1, H, W) prediction. normal: (3, H, W) prediction or None.
+        sample: the (un-batched) sample with ``depth`` and optionally ``normal``, ``labels``.
+        depth_range: (min, max) ground-truth depths scored.
+        stereo: also score disparity (S = 1 rectified pair; baseline from ``src_T_ref``).
+    """
+    gt = sample["depth"].float()
+    valid = torch.isfinite(gt) & (gt >= depth_range[0]) & (gt <= depth_range[1])
+    groups = {"all": valid}
+    if "labels" in sample:
+        for name, bit in REGIONS.items():
+            groups[name] = valid & ((sample["labels"] & bit) > 0)
+    out = {}
+    for group, mask in groups.items():
+        if not bool(mask.any()):
+            continue
+        values = depth_metrics(depth.float(), gt, mask)
+        angles = None
+        if normal is not None and "normal" in sample:
+            angles = normal_angles(normal.float(), sample["normal"].float(), mask[0])
+            values.update(normal_metrics(angles))
+        if stereo:
+            focal_baseline = float(sample["K"][0, 0]) * float(-sample["src_T_ref"][0, 0, 3])
+            values.update(disparity_metrics(focal_baseline / depth.float().clamp_min(1e-6),
+                                            focal_baseline / gt.clamp_min(1e-6), mask))
+        out[group] = (values, angles)
+    return out
+
+
+def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[float, float],
+                   stereo: bool = False, amp: str = "none", max_samples: Optional[int] = None,
+                   progress: bool = True, desc: str = "evaluate", on_prediction=None,
+                   batch_size: int = 1) -> EvalReport:
+    """Score ``model`` (put in eval mode, on ``device``) on the samples of ``dataset``.
+
+    ``batch_size`` > 1 needs samples of one size (e.g. a :class:`~nassd.datasets.ResizedDataset`
+    with a fixed size); eval-mode BatchNorm makes the scores independent of it, and on a CPU a
+    batch is much faster per image than single images.
+    ``on_prediction(i, sample, output)`` is called per image (e.g. to write pictures), with the
+    output sliced to that image (batch of one).
+    """
+    count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
+    if count == 0:
+        raise ValueError(f"{desc}: the data set has no samples")
+    model.eval()
+    aggregator = MetricAggregator()
+    report = EvalReport()
+    start = time.perf_counter()
+    with tqdm(total=count, desc=desc, unit="img", disable=not progress, leave=False) as bar:
+        for first in range(0, count, batch_size):
+            indices = range(first, min(first + batch_size, count))
+            samples = [dataset[i] for i in indices]
+            batch = to_device(torch.utils.data.default_collate(
+                [{k: v for k, v in s.items() if isinstance(v, torch.Tensor)} for s in samples]),
+                device)
+            output = run_model(model, batch, amp)
+            for j, (i, sample) in enumerate(zip(indices, samples)):
+                one = dataclasses.replace(output, **{
+                    f.name: getattr(output, f.name)[j:j + 1] for f in dataclasses.fields(output)
+                    if getattr(output, f.name) is not None})
+                depth = one.final_depth[0].float().cpu()
+                normal = one.final_normal[0].float().cpu() if one.final_normal is not None else None
+                for group, (values, angles) in score_sample(depth, normal, sample, depth_range,
+                                                            stereo).items():
+                    aggregator.add(group, values, angles)
+                    report.rows.append({"image": i, "region": group, **values})
+                if on_prediction is not None:
+                    on_prediction(i, sample, one)
+            bar.update(len(indices))
+    report.summary = aggregator.summary()
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def format_table(results: dict[str, dict], keys: tuple[str, ...], title: str) -> str:
+    """A text table of ``results[name][key]`` (name: "dataset/region" or a model name)."""
+    present = [k for k in keys if any(k in v for v in results.values())]
+    if not present:
+        return ""
+    name_w = max(12, *(len(n) for n in results))
+    header = f"{title:<{name_w}}" + "".join(f"{_short(k):>11}" for k in present)
+    lines = [header, "-" * len(header)]
+    for name, values in results.items():
+        cells = "".join(f"{values[k]:>11.4f}" if k in values else f"{'-':>11}" for k in present)
+        lines.append(f"{name:<{name_w}}{cells}")
+    return "\n".join(lines)
+
+
+def format_report(results: dict[str, dict]) -> str:
+    """Depth, normal and disparity tables of flat ``{name: {key: value}}`` results."""
+    tables = [format_table(results, DEPTH_KEYS, "depth"),
+              format_table(results, NORMAL_KEYS, "normals (deg, %)"),
+              format_table(results, DISPARITY_KEYS, "disparity (px, %)")]
+    return "\n\n".join(t for t in tables if t)
+
+
+def flatten(summaries: dict[str, dict]) -> dict[str, dict]:
+    """``{dataset: {group: values}}`` -> ``{"dataset/group": values}`` ("all" kept short)."""
+    return {(d if g == "all" else f"{d}/{g}"): v
+            for d, s in summaries.items() for g, v in s.items()}
+
+
+def write_report(out_dir: Path, summaries: dict[str, dict], rows: dict[str, list],
+                 extra: Optional[dict] = None) -> tuple[Path, Path]:
+    """``metrics.json`` (summaries + extra) and ``per_image.csv`` (rows of every data set)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "metrics.json"
+    json_path.write_text(json.dumps({**(extra or {}), "results": summaries}, indent=2))
+    csv_path = out_dir / "per_image.csv"
+    all_rows = [{"dataset": name, **row} for name, dataset_rows in rows.items()
+                for row in dataset_rows]
+    columns = list(dict.fromkeys(k for row in all_rows for k in row))
+    with open(csv_path, "w", newline="") as file:
+        writer = csv.DictWriter(file, columns)
+        writer.writeheader()
+        writer.writerows(all_rows)
+    return json_path, csv_path
+
+
+def _short(key: str) -> str:
+    return (key.replace("delta_1_25", "d<1.25").replace("normal_", "n_").replace("_pct", "%"))
+
+
+def parse_data_option(text: str) -> tuple[str, str]:
+    """``"NAME=PATH"`` of ``--data`` -> (name, path), the name checked."""
+    from .config import DATASETS
+
+    name, sep, path = text.partition("=")
+    if not sep or name not in DATASETS or not path:
+        raise ValueError(f"--data {text!r}: expected NAME=PATH with NAME one of "
+                         f"{', '.join(DATASETS)}")
+    return name, path
+
+
+def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "evaluate", help="depth/normal/disparity metrics of a checkpoint on data sets",
+        description="Evaluate a checkpoint: Abs Rel, Abs diff, Abs R-Inv (L1-inv), Sq Rel, RMSE, "
+                    "RMSE log, delta thresholds; normal angle statistics; disparity EPE, "
+                    ">1/>3 px and KITTI D1 for rectified stereo; per planar/textureless region "
+                    "where labels exist. Writes metrics.json and per_image.csv.")
+    parser.add_argument("--checkpoint", required=True, type=Path, help="a nassd checkpoint")
+    parser.add_argument("--data", action="append", default=[], metavar="NAME=PATH",
+                        help="data set to evaluate (repeatable; default: the checkpoint's "
+                             "training data set, test split)")
+    parser.add_argument("--split", default="test", help="scene list / subset (default test)")
+    parser.add_argument("--num-sources", type=int,
+                        help="source views per sample (default: all other frames of a scene)")
+    parser.add_argument("--size", type=parse_size, help="resize inputs to HxW (multiples of 4)")
+    parser.add_argument("--max-samples", type=int, help="evaluate at most this many per data set")
+    parser.add_argument("--batch-size", type=int, default=1,
+                        help="images per forward pass (> 1 needs --size)")
+    parser.add_argument("--out-dir", type=Path, default=Path("eval"), help="output folder")
+    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
+    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
+                        help="nassd_ext kernels (default) or the pure-torch references")
+    parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_evaluate)
+    return parser
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from .checkpoint import load_checkpoint, model_from_checkpoint
+    from .datasets import STEREO_DATASETS, ResizedDataset, build_dataset
+    from .distributed import choose_device
+
+    if args.batch_size > 1 and args.size is None:
+        raise ValueError("--batch-size > 1 needs --size HxW (images of one size to batch)")
+    device = choose_device(args.device)
+    ckpt = load_checkpoint(args.checkpoint)
+    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=args.checkpoint)
+    model.to(device)
+    data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
+    depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
+    summaries, rows = {}, {}
+    for name, path in data:
+        label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
+        dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources),
+                                 args.size)
+        report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
+                                args.amp, args.max_samples, not args.no_progress, desc=label,
+                                batch_size=args.batch_size)
+        summaries[label], rows[label] = report.summary, report.rows
+    print(format_report(flatten(summaries)))
+    json_path, csv_path = write_report(args.out_dir, summaries, rows, {
+        "checkpoint": str(args.checkpoint), "step": int(ckpt["step"]),
+        "depth_range": list(depth_range)})
+    print(f"\nwrote {json_path} and {csv_path}")
+    return 0

@@ -1,0 +1,175 @@
+"""``nassd infer``: depth, normals, confidence and a point cloud for one reference image.
+
+Inputs are either files — a reference image, source images, ``K`` as a 3x3 text matrix and one
+``src_T_ref`` pose per source (4x4 or 3x4 text, ``X_src = R X_ref + t``) — or a DeMoN scene
+folder and a frame of it. Outputs (``--out-dir``)::
+
+    depth.npy / depth.png            (H, W) float32 metres / inverse-depth colour map
+    normal.npy / normal.png          (3, H, W) camera-frame unit normals / RGB of (x, -y, -z)
+    confidence.npy / confidence.png  the largest plane probability per pixel, in [0, 1]
+    points.ply                       coloured 3D points in reference-camera coordinates
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, model_from_checkpoint
+from .config import parse_size
+from .data import read_scene
+from .data.geometry import backproject, relative_pose
+from .data.io import read_matrix, read_text_rows
+from .data.sample import load_image
+from .datasets import network_size, resize_sample
+from .distributed import choose_device
+from .evaluate import run_model, to_device
+from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png
+
+
+def read_pose(path: str | Path) -> torch.Tensor:
+    """A (4, 4) ``src_T_ref`` from a text file of a 4x4 or 3x4 matrix; must be finite."""
+    rows = read_text_rows(path, 4)
+    if rows.shape[0] not in (3, 4) or not np.isfinite(rows).all():
+        raise ValueError(f"{path}: expected a finite 4x4 or 3x4 pose matrix, got "
+                         f"{rows.shape[0]} rows")
+    pose = np.eye(4)
+    pose[:rows.shape[0]] = rows
+    return torch.from_numpy(pose).float()
+
+
+def sample_from_files(ref: Path, srcs: list[Path], K_path: Path, poses: list[Path]) -> dict:
+    if len(srcs) != len(poses):
+        raise ValueError(f"--src gives {len(srcs)} images but --poses {len(poses)} poses: "
+                         "one src_T_ref pose file per source image")
+    ref_image = load_image(ref)
+    size = tuple(ref_image.shape[-2:])
+    src_images = torch.stack([load_image(s, size) for s in srcs])
+    K = torch.from_numpy(read_matrix(K_path, (3, 3))).float()
+    return {"ref_image": ref_image, "src_images": src_images, "K": K,
+            "src_T_ref": torch.stack([read_pose(p) for p in poses])}
+
+
+def sample_from_scene(scene_dir: Path, ref_frame: int, src_frames: Optional[list[int]]) -> dict:
+    scene = read_scene(scene_dir)
+    count = len(scene.frames)
+    if not 0 <= ref_frame < count:
+        raise ValueError(f"--ref-frame {ref_frame}: {scene_dir} has frames 0..{count - 1}")
+    sources = src_frames if src_frames else [i for i in range(count) if i != ref_frame]
+    for i in sources:
+        if not 0 <= i < count or i == ref_frame:
+            raise ValueError(f"--src-frames: {i} is not another frame of {scene_dir} "
+                             f"(0..{count - 1})")
+    ref_image = load_image(scene.images[ref_frame])
+    size = tuple(ref_image.shape[-2:])
+    poses = [relative_pose(scene.poses[j], scene.poses[ref_frame]) for j in sources]
+    return {"ref_image": ref_image,
+            "src_images": torch.stack([load_image(scene.images[j], size) for j in sources]),
+            "K": torch.from_numpy(scene.K).float(),
+            "src_T_ref": torch.from_numpy(np.stack(poses)).float()}
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY of (N, 3) float32 points and (N, 3) uint8 colours."""
+    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, axis in enumerate("xyz"):
+        vertex[axis] = points[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = colors[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(points)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as file:
+        file.write(header.encode("ascii"))
+        file.write(vertex.tobytes())
+
+
+def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
+                  min_confidence: float = 0.0) -> dict[str, Path]:
+    """Write the files listed in the module docstring; returns them by name."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    depth = output.final_depth[0, 0].float().cpu().numpy()
+    files = {"depth.npy": depth, "depth.png": depth_picture(depth)}
+    if output.final_normal is not None:
+        normal = output.final_normal[0].float().cpu().numpy()
+        files["normal.npy"], files["normal.png"] = normal, normal_picture(normal)
+    confidence = output.probability[0].float().amax(0).cpu().numpy()
+    files["confidence.npy"] = confidence
+    files["confidence.png"] = colorize(confidence, 0.0, 1.0)
+    written = {}
+    for name, value in files.items():
+        path = out_dir / name
+        if name.endswith(".npy"):
+            np.save(path, value.astype(np.float32))
+        else:
+            save_png(path, value)
+        written[name] = path
+    keep = np.isfinite(depth) & (depth > 0) & (depth <= max_depth) & (confidence >= min_confidence)
+    points = backproject(torch.from_numpy(depth).double()[None, None], sample["K"].double()[None])
+    points = points[0].permute(1, 2, 0).numpy()[keep].astype(np.float32)
+    colors = image_picture(sample["ref_image"])[keep]
+    write_ply(out_dir / "points.ply", points, colors)
+    written["points.ply"] = out_dir / "points.ply"
+    return written
+
+
+def add_infer_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "infer", help="depth, normals, confidence and a point cloud from posed images",
+        description="Run a trained model on one reference image and its source views, given "
+                    "as files (--ref, --src, --K, --poses) or as a DeMoN scene folder "
+                    "(--scene, --ref-frame).")
+    parser.add_argument("--checkpoint", type=Path, help="a trained nassd checkpoint (required)")
+    parser.add_argument("--ref", type=Path, help="reference image")
+    parser.add_argument("--src", type=Path, nargs="+", default=[], help="source image(s)")
+    parser.add_argument("--K", type=Path, help="3x3 intrinsics text file (pixels of --ref)")
+    parser.add_argument("--poses", type=Path, nargs="+", default=[],
+                        help="one 4x4 (or 3x4) src_T_ref text file per source image")
+    parser.add_argument("--scene", type=Path, help="a DeMoN scene folder instead of the files")
+    parser.add_argument("--ref-frame", type=int, default=0, help="reference frame of --scene")
+    parser.add_argument("--src-frames", type=int, nargs="+", help="source frames of --scene "
+                        "(default: all the others)")
+    parser.add_argument("--size", type=parse_size, help="resize the inputs to HxW "
+                        "(default: the image size rounded down to multiples of 4)")
+    parser.add_argument("--min-confidence", type=float, default=0.0,
+                        help="leave points under this confidence out of points.ply")
+    parser.add_argument("--out-dir", type=Path, default=Path("nassd_infer"), help="output folder")
+    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
+    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
+                        help="nassd_ext kernels (default) or the pure-torch references")
+    parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+    parser.set_defaults(func=run_infer)
+    return parser
+
+
+def run_infer(args: argparse.Namespace) -> int:
+    if args.checkpoint is None:
+        raise ValueError("no model: nassd infer needs --checkpoint PATH, a checkpoint written "
+                         "by nassd train (runs/<name>/checkpoints/best.pt) or nassd demo")
+    if args.scene is not None:
+        sample = sample_from_scene(args.scene, args.ref_frame, args.src_frames)
+    else:
+        missing = [flag for flag, value in (("--ref", args.ref), ("--src", args.src),
+                                            ("--K", args.K), ("--poses", args.poses)) if not value]
+        if missing:
+            raise ValueError(f"give --scene DIR, or all of --ref, --src, --K and --poses "
+                             f"(missing {', '.join(missing)})")
+        sample = sample_from_files(args.ref, args.src, args.K, args.poses)
+    sample = resize_sample(sample, network_size(*sample["ref_image"].shape[-2:],
+                                                max_size=args.size))
+    device = choose_device(args.device)
+    model, config = model_from_checkpoint(load_checkpoint(args.checkpoint), ops=args.ops,
+                                          path=args.checkpoint)
+    model.to(device)
+    batch = to_device({k: v[None] for k, v in sample.items()}, device)
+    output = run_model(model, batch, args.amp, return_probability=True)
+    written = write_outputs(args.out_dir, sample, output,
+                            config.model.mindepth * config.model.num_planes, args.min_confidence)
+    print(f"wrote {', '.join(written)} to {args.out_dir}")
+    return 0

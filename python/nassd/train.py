@@ -1,0 +1,425 @@
+"""``nassd train``: the two training stages of NAS, resumable, on one process or under torchrun.
+
+Stage 1 trains MVDNet (depth + NNet normals) with ``L_z + λ_n L_n``, Adam 2e-4; stage 2 starts
+from a stage-1 checkpoint (``--init-from``), adds the consistency module and ``λ_c L_c``, and
+trains it with Adam 1e-4 (paper §4). ``torchrun --nproc_per_node N nassd train ...`` runs
+DistributedDataParallel; ``--batch-size`` is per process, so the global batch is
+``N * batch_size * accumulate``.
+
+A run folder holds ``config.yaml``, ``checkpoints/step_*.pt`` (the last K) and ``best.pt``,
+``train_log.csv`` (+ ``val_log.csv``) and ``tensorboard/``. ``--resume`` restores the model,
+optimizer, scheduler, scaler, RNG states and step; the data order is a function of the seed and
+the step (datasets.py), so the resumed run sees the batches the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import random
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .checkpoint import (CheckpointManager, capture_rng_state, latest_checkpoint,
+                         load_checkpoint, restore_rng_state)
+from .config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides, config_from_dict,
+                     load_config, parse_set_option, parse_size, save_config)
+from .datasets import AugmentedDataset, ResizedDataset, SampleStream, build_dataset
+from .distributed import DistContext, init_distributed, shutdown_distributed
+from .evaluate import evaluate_model, to_device
+from .logging_utils import TrainLogger
+from .losses import NASLoss
+from .models import NASModel
+from .precision import autocast, grad_scaler
+
+# Settings a resumed run may change; everything else comes from the checkpoint, so that the
+# continuation is the same run.
+RESUMABLE_CHANGES = ("steps", "time_budget", "log_every", "ckpt_every", "keep_last", "val_every",
+                     "val_samples", "device", "ops", "checkpoint_activations", "out_dir",
+                     "skip_nonfinite")
+_TERMS = ("total", "depth", "depth_init", "normal", "consistency")
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or infinite (and ``--skip-nonfinite`` was not given)."""
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    step: int                                   # the last step run (trained or skipped)
+    losses: list = field(default_factory=list)  # total loss of each step of this call
+    checkpoint: Optional[Path] = None           # the last checkpoint written
+    stop_reason: str = "steps"                  # "steps" or "time budget"
+    skipped: int = 0                            # steps skipped for a non-finite loss
+
+
+def build_model(config: TrainConfig) -> NASModel:
+    """The untrained model of a configuration; its initial weights follow from ``config.seed``."""
+    torch.manual_seed(config.seed)
+    return NASModel.build(**config.model.build_kwargs(), ops=config.ops,
+                          checkpoint=config.checkpoint_activations)
+
+
+def lr_factor(config: TrainConfig, step: int) -> float:
+    """Multiplier of the base learning rate after ``step`` optimizer steps."""
+    warmup = min(1.0, (step + 1) / config.optim.warmup_steps) if config.optim.warmup_steps else 1.0
+    if config.optim.schedule == "cosine":
+        return warmup * 0.5 * (1 + math.cos(math.pi * min(step, config.steps) / config.steps))
+    if config.optim.schedule == "step":
+        return warmup * 0.5 ** (step // config.optim.step_size)
+    return warmup
+
+
+def init_from_stage1(model: NASModel, path: str) -> None:
+    """Load MVDNet's weights from a (stage-1 or stage-2) checkpoint."""
+    ckpt = load_checkpoint(path)
+    weights = {k[len("mvdnet."):]: v for k, v in ckpt["model"].items() if k.startswith("mvdnet.")}
+    try:
+        model.mvdnet.load_state_dict(weights)
+    except RuntimeError as error:
+        raise ValueError(f"--init-from {path}: its MVDNet does not match the configured model "
+                         f"({str(error).splitlines()[0]}); use the same model settings") from error
+
+
+def resolve_resume(config: TrainConfig, resume: str) -> tuple[TrainConfig, dict, Path]:
+    """The checkpoint to resume from and the configuration to continue with: the checkpoint's,
+    with the :data:`RESUMABLE_CHANGES` taken from ``config`` (other differences are reported)."""
+    if resume in ("latest", "auto"):
+        path = latest_checkpoint(Path(config.out_dir) / "checkpoints")
+        if path is None:
+            raise FileNotFoundError(
+                f"--resume: no checkpoint in {Path(config.out_dir) / 'checkpoints'}")
+    else:
+        path = Path(resume)
+    ckpt = load_checkpoint(path)
+    saved = config_from_dict(ckpt["config"], f"{path}: config").to_dict()
+    current = config.to_dict()
+    for key in RESUMABLE_CHANGES:
+        saved[key] = current[key]
+    saved["data"]["workers"] = current["data"]["workers"]
+    ignored = [key for key, value in _flat(current).items() if _flat(saved)[key] != value]
+    if ignored:
+        warnings.warn(f"resuming {path}: keeping its settings of {', '.join(ignored)} "
+                      "(a resumed run continues the run it saved)", stacklevel=2)
+    return config_from_dict(saved, f"{path}: config"), ckpt, path
+
+
+def _flat(values: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def train(config: TrainConfig, resume: Optional[str] = None, progress: bool = True) -> TrainResult:
+    """Train as ``config`` says; ``resume`` is a checkpoint path or ``"latest"`` (of out_dir)."""
+    ckpt = None
+    config.validate()
+    if resume is not None:
+        config, ckpt, _ = resolve_resume(config, resume)
+    elif latest_checkpoint(Path(config.out_dir) / "checkpoints") is not None:
+        raise ValueError(f"--out-dir {config.out_dir} already holds the checkpoints of a run: "
+                         "continue it with --resume, or choose another --out-dir")
+    context = init_distributed(config.device)
+    try:
+        return _Trainer(config, context, ckpt, progress).run()
+    finally:
+        shutdown_distributed(context)
+
+
+class _Trainer:
+    def __init__(self, config: TrainConfig, context: DistContext, ckpt: Optional[dict],
+                 progress: bool):
+        self.config, self.context, self.progress = config, context, progress
+        self.device = context.device
+        self.out_dir = Path(config.out_dir)
+        self.start_step = int(ckpt["step"]) if ckpt else 0
+        random.seed(config.seed + context.rank)
+        np.random.seed(config.seed + context.rank)
+
+        self.base = build_dataset(config.data.dataset, config.data.path, config.data.split,
+                                  config.data.num_sources)
+        dataset = AugmentedDataset(self.base, config.seed, config.data.crop,
+                                   config.data.scale_range, config.data.jitter)
+        per_step = config.data.batch_size * config.accumulate
+        stream = SampleStream(len(dataset), config.seed, context.rank, context.world,
+                              skip=self.start_step * per_step)
+        self.loader = torch.utils.data.DataLoader(
+            dataset, batch_size=config.data.batch_size, sampler=stream,
+            num_workers=config.data.workers, pin_memory=self.device.type == "cuda")
+        self.val_data = self._validation_data() if context.is_main else None
+
+        self.model = build_model(config).to(self.device)
+        if config.model.stage == 2 and ckpt is None:
+            if not config.init_from:
+                raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
+                                 "give the stage-1 checkpoint with --init-from")
+            init_from_stage1(self.model, config.init_from)
+        trainable = {id(p) for p in self.model.trainable_parameters()}
+        for p in self.model.parameters():  # DDP must only wait for gradients that will come
+            p.requires_grad_(id(p) in trainable)
+        if context.enabled and config.sync_bn and self.device.type == "cuda":
+            self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+        self.net = self.model
+        if context.enabled:
+            has_normals = "normal" in self.base[0]
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device] if self.device.type == "cuda" else None,
+                find_unused_parameters=config.model.with_nnet and not has_normals)
+
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=config.lr, betas=tuple(config.optim.betas),
+                                          weight_decay=config.optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(config, s))
+        self.scaler = grad_scaler(self.device, config.amp)
+        self.loss_fn = NASLoss(config.model.mindepth, config.model.num_planes,
+                               config.loss.lambda_z, config.loss.lambda_n, config.loss.lambda_c,
+                               ops=config.ops)
+        if ckpt is not None:
+            self._restore(ckpt)
+
+    def _validation_data(self):
+        if not self.config.val_every:
+            return None
+        data = self.config.data
+        try:
+            base = build_dataset(data.dataset, data.path, data.val_split, data.num_sources)
+        except FileNotFoundError as error:
+            raise ValueError(f"--val-every needs the {data.val_split!r} split: {error}") from error
+        return ResizedDataset(base)
+
+    def _restore(self, ckpt: dict) -> None:
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        if self.scaler is not None and ckpt.get("scaler"):
+            self.scaler.load_state_dict(ckpt["scaler"])
+        restore_rng_state(ckpt["rng"])
+
+    def _state(self) -> dict:
+        return {"config": self.config.to_dict(), "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict() if self.scaler is not None else None,
+                "rng": capture_rng_state()}
+
+    def run(self) -> TrainResult:
+        config, context = self.config, self.context
+        main = context.is_main
+        result = TrainResult(self.out_dir, self.start_step)
+        manager = logger = None
+        if main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            save_config(config, self.out_dir / "config.yaml")
+            manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
+            logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
+        bar = tqdm(total=config.steps, initial=self.start_step, unit="step", desc="train",
+                   disable=not (main and self.progress), dynamic_ncols=True)
+        batches = iter(self.loader)
+        started = time.perf_counter()
+        interval: list[float] = []
+        validation: Optional[float] = None
+        self.model.train()
+        try:
+            for step in range(self.start_step + 1, config.steps + 1):
+                step_start = time.perf_counter()
+                terms = self._step(step, batches)
+                result.step = step
+                bar.update(step - bar.n)
+                if terms is None:
+                    result.skipped += 1
+                else:
+                    result.losses.append(terms["total"])
+                    interval.append(terms["total"])
+                    bar.set_postfix(loss=f"{terms['total']:.4f}",
+                                    lr=f"{self.scheduler.get_last_lr()[0]:.1e}")
+                if main and terms is not None and (step % config.log_every == 0
+                                                   or step == config.steps):
+                    seconds = time.perf_counter() - step_start
+                    logger.log(step, {**terms, "lr": self.scheduler.get_last_lr()[0],
+                                      "samples_per_s": self._samples_per_step() / seconds,
+                                      "elapsed_s": time.perf_counter() - started})
+                if self.val_data is not None and step % config.val_every == 0:
+                    validation = self._validate(step, logger)
+                out_of_time = (config.time_budget is not None
+                               and time.perf_counter() - started > config.time_budget)
+                out_of_time = context.any(out_of_time)
+                if step % config.ckpt_every == 0 or step == config.steps or out_of_time:
+                    # best.pt: lowest validation Abs Rel, else lowest mean training loss
+                    # since the previous checkpoint.
+                    metric = validation if validation is not None else (
+                        float(np.mean(interval)) if interval else None)
+                    interval = []
+                    if main:
+                        result.checkpoint = manager.save(self._state(), step, metric)
+                    context.barrier()
+                if out_of_time:
+                    result.stop_reason = "time budget"
+                    break
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+        return result
+
+    def _samples_per_step(self) -> int:
+        return self.config.data.batch_size * self.config.accumulate * self.context.world
+
+    def _step(self, step: int, batches) -> Optional[dict]:
+        """One optimizer step over ``accumulate`` micro-batches; None if skipped (non-finite)."""
+        config = self.config
+        self.optimizer.zero_grad(set_to_none=True)
+        sums = dict.fromkeys(_TERMS, 0.0)
+        for micro in range(config.accumulate):
+            batch = to_device(next(batches), self.device)
+            last = micro == config.accumulate - 1
+            sync = (self.net.no_sync() if self.context.enabled and not last
+                    else contextlib.nullcontext())
+            with sync:
+                with autocast(self.device, config.amp):
+                    output = self.net(batch["ref_image"], batch["src_images"], batch["K"],
+                                      batch["src_T_ref"])
+                terms = self.loss_fn(output, batch["depth"], batch.get("normal"), batch["K"])
+                total = terms["total"]
+                if self.context.any(not bool(torch.isfinite(total.detach()))):
+                    return self._non_finite(step, micro, batch, terms)
+                loss = total / config.accumulate
+                (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+            for key in _TERMS:
+                sums[key] += float(terms[key].detach()) / config.accumulate
+        if config.optim.grad_clip:
+            if self.scaler is not None:
+                self.scaler.unscale_(self.optimizer)
+            torch.nn.utils.clip_grad_norm_(
+                [p for p in self.model.parameters() if p.requires_grad], config.optim.grad_clip)
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        self.scheduler.step()
+        values = self.context.mean(torch.tensor([sums[k] for k in _TERMS], dtype=torch.float64))
+        return dict(zip(_TERMS, values.tolist()))
+
+    def _non_finite(self, step: int, micro: int, batch: dict, terms: dict) -> None:
+        samples = ", ".join(self._describe(int(i)) for i in batch["index"].tolist())
+        values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
+        message = (f"non-finite loss at step {step} (micro-batch {micro}, epoch "
+                   f"{int(batch['epoch'][0])}): {values}; batch samples: {samples}")
+        if not self.config.skip_nonfinite:
+            raise NonFiniteLossError(message + ". Check these samples' ground truth, lower the "
+                                     "learning rate or use --amp none; --skip-nonfinite skips "
+                                     "such batches.")
+        if self.context.is_main:
+            tqdm.write(f"skipping: {message}")
+        self.optimizer.zero_grad(set_to_none=True)
+        return None
+
+    def _describe(self, index: int) -> str:
+        """A sample as a user can find it: scene folder and frame where the data set says."""
+        entry = getattr(self.base, "samples", None)
+        if entry is not None and index < len(entry):
+            item = entry[index]
+            scene = getattr(item[0], "path", item[0])
+            frames = getattr(item[0], "frames", None)
+            frame = frames[item[1]] if frames is not None else item[1]
+            return f"#{index} ({scene}, frame {frame})"
+        return f"#{index}"
+
+    def _validate(self, step: int, logger: Optional[TrainLogger]) -> Optional[float]:
+        if self.val_data is None:
+            return None
+        mindepth = self.config.model.mindepth
+        report = evaluate_model(self.model, self.val_data, self.device,
+                                (mindepth, mindepth * self.config.model.num_planes),
+                                amp=self.config.amp, max_samples=self.config.val_samples,
+                                progress=False, desc="validate")
+        self.model.train()
+        values = report.summary.get("all", {})
+        logger.log(step, {k: v for k, v in values.items() if k != "images"}, validation=True)
+        return values.get("abs_rel")
+
+
+def add_train_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "train", help="train a model (stage 1 or 2); torchrun for several processes",
+        description="Train NAS. Settings come from --config (YAML), then --set KEY=VALUE, then "
+                    "the flags below. Run under torchrun --nproc_per_node N for DDP.")
+    parser.add_argument("--config", type=Path, help="YAML configuration file")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any setting, e.g. --set model.feature_base=16")
+    parser.add_argument("--stage", type=int, choices=(1, 2), help="1: MVDNet; 2: + consistency")
+    parser.add_argument("--init-from", help="stage-1 checkpoint that initialises stage 2")
+    parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
+    parser.add_argument("--data-path", help="data set folder")
+    parser.add_argument("--num-sources", type=int, help="source views per sample")
+    parser.add_argument("--crop", type=parse_size, help="random crop HxW (multiples of 4)")
+    parser.add_argument("--batch-size", type=int, help="samples per process and micro-batch")
+    parser.add_argument("--accumulate", type=int, help="micro-batches per optimizer step")
+    parser.add_argument("--workers", type=int, help="data loader processes")
+    parser.add_argument("--planes", type=int, help="depth hypotheses D (model.num_planes)")
+    parser.add_argument("--mindepth", type=float, help="nearest plane depth (metres)")
+    parser.add_argument("--lr", type=float, help="learning rate (default 2e-4 / 1e-4 by stage)")
+    parser.add_argument("--steps", type=int, help="train until this optimizer step")
+    parser.add_argument("--seed", type=int, help="seed of weights, data order and augmentation")
+    parser.add_argument("--amp", choices=AMP_MODES, help="mixed precision (default none)")
+    parser.add_argument("--ops", choices=("fused", "reference"),
+                        help="nassd_ext kernels (default) or the pure-torch references")
+    parser.add_argument("--checkpoint-activations", action="store_true", default=None,
+                        help="recompute activations in backward to save memory")
+    parser.add_argument("--device", help="auto (default), cpu, cuda, cuda:1, ...")
+    parser.add_argument("--sync-bn", action="store_true", default=None,
+                        help="SyncBatchNorm across DDP processes (CUDA)")
+    parser.add_argument("--out-dir", help="run folder (default runs/nassd)")
+    parser.add_argument("--resume", nargs="?", const="latest", metavar="CHECKPOINT",
+                        help="continue a run: from CHECKPOINT, or the latest one of --out-dir")
+    parser.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    parser.add_argument("--keep-last", type=int, help="step checkpoints kept (plus best.pt)")
+    parser.add_argument("--log-every", type=int, help="steps between log rows")
+    parser.add_argument("--val-every", type=int, help="steps between validations (0: never)")
+    parser.add_argument("--skip-nonfinite", action="store_true", default=None,
+                        help="skip a batch whose loss is NaN/inf instead of stopping")
+    parser.add_argument("--time-budget", type=float, help="stop after this many seconds")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_train)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Defaults <- --config <- --set <- flags."""
+    config = load_config(args.config)
+    config = apply_overrides(config, dict(parse_set_option(s) for s in args.set))
+    flags = {
+        "model.stage": args.stage, "init_from": args.init_from, "data.dataset": args.dataset,
+        "data.path": args.data_path, "data.num_sources": args.num_sources,
+        "data.crop": list(args.crop) if args.crop else None, "data.batch_size": args.batch_size,
+        "accumulate": args.accumulate, "data.workers": args.workers,
+        "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
+        "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
+        "checkpoint_activations": args.checkpoint_activations, "device": args.device,
+        "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
+        "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
+        "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,
+    }
+    return apply_overrides(config, flags)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    result = train(config_from_args(args), resume=args.resume, progress=not args.no_progress)
+    if result.checkpoint is not None:
+        note = f" ({result.stop_reason})" if result.stop_reason != "steps" else ""
+        print(f"trained to step {result.step}{note}; last checkpoint {result.checkpoint}")
+    return 0

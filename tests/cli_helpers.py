@@ -1,0 +1,38 @@
+"""Test helpers for the command-line and training tests: tiny data, a tiny model, a runner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from nassd.cli import main
+from nassd.data import write_synthetic_dataset
+
+# The full architecture at widths a 2-core CPU trains in a fraction of a second per step.
+TINY_MODEL = {"num_planes": 8, "mindepth": 0.5, "feature_channels": 8, "feature_base": 4,
+              "feature_blocks": [1, 1, 1, 1], "volume_channels": 4, "context_widths": [4] * 6,
+              "nnet_channels": 4, "nnet_widths": [4] * 6}
+SIZE = (32, 48)
+
+
+def write_tiny_data(root: Path) -> Path:
+    """Three synthetic scenes of three 32x48 views: two train scenes, one test scene."""
+    write_synthetic_dataset(root, num_scenes=3, views_per_scene=3, height=SIZE[0],
+                            width=SIZE[1], seed=0, test_fraction=0.34)
+    return root
+
+
+def write_tiny_config(path: Path, data_dir: Path, out_dir: Path, **top) -> Path:
+    """A YAML config of the tiny model on ``data_dir`` (reference ops: no kernel needed)."""
+    config = {"model": TINY_MODEL,
+              "data": {"dataset": "synthetic", "path": str(data_dir), "batch_size": 2,
+                       "num_sources": 2},
+              "out_dir": str(out_dir), "ops": "reference", "log_every": 1, **top}
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def run_cli(*args) -> int:
+    """``nassd ARGS`` in this process; returns the exit status."""
+    return main([str(a) for a in args])

@@ -1,0 +1,120 @@
+"""Smoke tests of the command line, in-process: every subcommand on tiny synthetic data."""
+import json
+
+import numpy as np
+import pytest
+
+from cli_helpers import SIZE, run_cli, write_tiny_config, write_tiny_data
+from nassd.data import read_scene
+from nassd.data.geometry import relative_pose
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model trained for two steps through ``nassd train``: (data dir, checkpoint)."""
+    root = tmp_path_factory.mktemp("cli")
+    data_dir = write_tiny_data(root / "data")
+    config = write_tiny_config(root / "tiny.yaml", data_dir, root / "run")
+    assert run_cli("train", "--config", config, "--steps", 2, "--ckpt-every", 1,
+                   "--keep-last", 1, "--no-progress") == 0
+    run = root / "run"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["best.pt",
+                                                                        "step_00000002.pt"]
+    assert (run / "config.yaml").is_file() and (run / "train_log.csv").is_file()
+    return data_dir, run / "checkpoints" / "step_00000002.pt"
+
+
+def test_synth_writes_a_dataset(tmp_path):
+    assert run_cli("synth", tmp_path / "s", "--scenes", 2, "--height", 32, "--width", 48) == 0
+    assert (tmp_path / "s" / "train.txt").is_file()
+
+
+def test_evaluate_writes_table_json_and_csv(trained, tmp_path, capsys):
+    data_dir, checkpoint = trained
+    assert run_cli("evaluate", "--checkpoint", checkpoint, "--data", f"synthetic={data_dir}",
+                   "--ops", "reference", "--out-dir", tmp_path, "--no-progress",
+                   "--size", "32x48", "--batch-size", 2) == 0
+    out = capsys.readouterr().out
+    assert "abs_rel" in out and "n_mean" in out
+    results = json.loads((tmp_path / "metrics.json").read_text())["results"]["synthetic"]
+    assert {"all", "planar", "textureless"} <= set(results)
+    for key in ("abs_rel", "abs_diff", "abs_inv", "sq_rel", "rmse", "rmse_log", "delta_1_25",
+                "normal_mean", "normal_median", "normal_pct_11_25"):
+        assert np.isfinite(results["all"][key]), key
+    header = (tmp_path / "per_image.csv").read_text().splitlines()[0]
+    assert header.startswith("dataset,image,region,abs_rel")
+
+
+def test_infer_from_scene_and_from_files(trained, tmp_path, capsys):
+    data_dir, checkpoint = trained
+    scene_dir = data_dir / "scene_00002"
+    assert run_cli("infer", "--checkpoint", checkpoint, "--scene", scene_dir, "--ref-frame", 1,
+                   "--ops", "reference", "--out-dir", tmp_path / "a") == 0
+    depth = np.load(tmp_path / "a" / "depth.npy")
+    assert depth.shape == SIZE and np.isfinite(depth).all()
+    confidence = np.load(tmp_path / "a" / "confidence.npy")
+    assert ((confidence > 0) & (confidence <= 1)).all()
+    for name in ("depth.png", "normal.png", "confidence.png", "normal.npy"):
+        assert (tmp_path / "a" / name).is_file(), name
+    ply = (tmp_path / "a" / "points.ply").read_bytes()
+    count = int(ply.split(b"element vertex ")[1].split(b"\n")[0])
+    assert count > 0 and len(ply.split(b"end_header\n", 1)[1]) == 15 * count
+
+    # The same views as files: K and src_T_ref text matrices.
+    scene = read_scene(scene_dir)
+    np.savetxt(tmp_path / "K.txt", scene.K)
+    poses = []
+    for j in (0, 2):
+        poses.append(tmp_path / f"pose{j}.txt")
+        np.savetxt(poses[-1], relative_pose(scene.poses[j], scene.poses[1]))
+    assert run_cli("infer", "--checkpoint", checkpoint, "--ref", scene.images[1],
+                   "--src", scene.images[0], scene.images[2], "--K", tmp_path / "K.txt",
+                   "--poses", *poses, "--ops", "reference", "--out-dir", tmp_path / "b") == 0
+    np.testing.assert_allclose(np.load(tmp_path / "b" / "depth.npy"), depth, rtol=1e-4)
+
+
+def test_infer_without_checkpoint_fails_clearly(capsys):
+    assert run_cli("infer", "--scene", "x") == 1
+    assert "needs --checkpoint" in capsys.readouterr().err
+
+
+def test_infer_missing_pose_file(trained, tmp_path, capsys):
+    data_dir, checkpoint = trained
+    scene = read_scene(data_dir / "scene_00000")
+    np.savetxt(tmp_path / "K.txt", scene.K)
+    assert run_cli("infer", "--checkpoint", checkpoint, "--ref", scene.images[0],
+                   "--src", scene.images[1], "--K", tmp_path / "K.txt",
+                   "--poses", tmp_path / "nope.txt", "--ops", "reference") == 1
+    assert "nope.txt" in capsys.readouterr().err
+
+
+def test_viz_draws_the_diagnostics(trained, tmp_path):
+    data_dir, checkpoint = trained
+    assert run_cli("viz", "--checkpoint", checkpoint, "--data", f"synthetic={data_dir}",
+                   "--pixel", "10,10", "--ops", "reference", "--out-dir", tmp_path) == 0
+    for name in ("overview.png", "probability_offsets.png", "probability_row.png",
+                 "distributions.png", "nnet_slices.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+
+
+def test_demo_with_a_tiny_budget(tmp_path, capsys):
+    assert run_cli("demo", "--out-dir", tmp_path, "--steps", 2, "--scenes", 4, "--size",
+                   "32x48", "--ops", "reference", "--no-progress", "--pictures", 1) == 0
+    out = capsys.readouterr().out
+    assert "synthetic untrained" in out and "synthetic trained" in out
+    report = json.loads((tmp_path / "metrics.json").read_text())
+    assert report["steps"] == 2
+    assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])
+    assert (tmp_path / "pictures" / "synthetic_000.png").is_file()
+    assert (tmp_path / "viz" / "overview.png").is_file()
+
+
+def test_bench_runs_the_scripts_or_says_where_they_are(tmp_path, monkeypatch, capfd):
+    import nassd.bench_command as bench_command
+
+    monkeypatch.setattr(bench_command, "bench_dir", lambda: tmp_path)
+    assert run_cli("bench", "ops") == 1
+    assert "bench_ops.py" in capfd.readouterr().err
+    (tmp_path / "bench_ops.py").write_text("import sys; print('ran', sys.argv[1:])")
+    assert run_cli("bench", "ops", "--iters", "3") == 0
+    assert "ran ['--iters', '3']" in capfd.readouterr().out
