@@ -15,6 +15,25 @@ from ._loader import require
 
 __all__ = ["plane_sweep_volume", "slice_net", "normalized_slice_sum", "depth_normal_consistency"]
 
+def _autocast_dtype(x: torch.Tensor) -> Optional[torch.dtype]:
+    """The autocast dtype active for x's device, or None outside autocast.
+
+    The ops have no autocast kernels of their own, so the wrappers apply autocast's policy:
+    feature tensors of the volume ops run in the low-precision dtype (the memory saving), the
+    loss and the normalisation in float32. Cameras, poses and depths are never cast down.
+    """
+    device_type = x.device.type
+    if device_type not in ("cpu", "cuda") or not torch.is_autocast_enabled(device_type):
+        return None
+    return torch.get_autocast_dtype(device_type)
+
+
+def _cast(dtype: Optional[torch.dtype], *tensors):
+    if dtype is None:
+        return tensors
+    return tuple(t if t is None or not t.is_floating_point() else t.to(dtype) for t in tensors)
+
+
 # Working-set budget for slice_net's automatic chunk: slices are folded into the batch until one
 # chunk's activations reach about this many bytes.
 _SLICE_NET_CHUNK_BYTES = 256 * 2**20
@@ -51,6 +70,7 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
     Example:
         >>> vol = plane_sweep_volume(f_ref, f_src, K4, K4, T, depths)  # (B,64,D,H,W) for C=32
     """
+    ref, src = _cast(_autocast_dtype(ref), ref, src)
     _checks.plane_sweep_volume(ref, src, K_ref, K_src, src_T_ref, depths, mode, groups)
     require()
     return torch.ops.nassd.plane_sweep_volume(ref, src, K_ref, K_src, src_T_ref, depths, mode,
@@ -67,6 +87,8 @@ def normalized_slice_sum(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     Returns:
         (B,C,H,W) unit vectors (zero where the sum is zero).
     """
+    if _autocast_dtype(x) is not None:
+        (x,) = _cast(torch.float32, x)
     _checks.normalized_slice_sum(x)
     require()
     return torch.ops.nassd.normalized_slice_sum(x, float(eps))
@@ -92,6 +114,9 @@ def slice_net(volume: torch.Tensor, weights: Sequence[torch.Tensor], dilations: 
             channels (a normal map for Cout = 3); ``"none"`` -> (B,Cout,S,H,W).
         chunk: slices per batch fold; ``None`` picks it from a ~256 MB activation budget.
     """
+    low = _autocast_dtype(volume)
+    if low is not None:
+        volume, shared, *weights = _cast(low, volume, shared, *weights)
     _checks.slice_net(volume, weights, dilations, shared, reduce)
     require()
     if chunk is None:
@@ -131,6 +156,8 @@ def depth_normal_consistency(depth: torch.Tensor, normal: torch.Tensor, K: torch
 
     Gradients flow to ``depth`` and ``normal``; ``K`` and ``mask`` receive none.
     """
+    if _autocast_dtype(depth) is not None:
+        depth, normal = _cast(torch.float32, depth, normal)
     _checks.depth_normal_consistency(depth, normal, K, mask, reduction, beta, scale, eps)
     require()
     return torch.ops.nassd.depth_normal_consistency(depth, normal, K, mask, float(beta),

@@ -44,6 +44,16 @@ def source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int)
     Returns x, y (B,D,H,W) source pixel coordinates and ``valid`` (B,D,H,W), False for points at
     or behind the source camera.
     """
+    with _no_autocast(depths):
+        return _source_coordinates(K_ref, K_src, src_T_ref, depths, height, width)
+
+
+def _no_autocast(x: torch.Tensor):
+    # Camera geometry and the loss stay in float32/float64 under autocast (as the kernels do).
+    return torch.autocast(x.device.type, enabled=False)
+
+
+def _source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int):
     dtype = _opmath(depths.dtype if depths.dtype == torch.float64 else K_ref.dtype)
     B = K_ref.shape[0]
     T = src_T_ref.to(dtype)
@@ -140,6 +150,11 @@ def depth_normal_consistency(depth: torch.Tensor, normal: torch.Tensor, K: torch
                              reduction: str = "mean") -> torch.Tensor:
     """The paper's consistency loss L_c; see :func:`nassd_ext.depth_normal_consistency`."""
     _checks.depth_normal_consistency(depth, normal, K, mask, reduction, beta, scale, eps)
+    with _no_autocast(depth):
+        return _depth_normal_consistency(depth, normal, K, mask, beta, scale, eps, reduction)
+
+
+def _depth_normal_consistency(depth, normal, K, mask, beta, scale, eps, reduction):
     B, _, H, W = depth.shape
     dtype = _opmath(depth.dtype)
     Z, n = depth.to(dtype), normal.to(dtype)

@@ -376,3 +376,15 @@ def test_warp_on_real_frames(device, scene):
     expected, helper_mask = warp_to_reference(image1, depth[None], K, src_T_ref)
     both = mask & helper_mask
     assert (warped - expected).abs().mean(0)[both].max() < 1e-3
+
+
+@pytest.mark.parametrize("mode", ["concat", "correlation"])
+def test_autocast_bf16(device, mode):
+    """Under autocast the features run in bfloat16 while the projection stays in float32."""
+    ref, src, K_ref, K_src, T, depths = make_case(5, device=device)
+    with torch.autocast(device.type, dtype=torch.bfloat16):
+        got = nassd_ext.plane_sweep_volume(ref, src, K_ref, K_src, T, depths, mode, 2)
+    want = reference.plane_sweep_volume(ref.bfloat16(), src.bfloat16(), K_ref, K_src, T, depths,
+                                        mode, 2)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got, want, **TOL[torch.bfloat16])

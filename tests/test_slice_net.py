@@ -121,3 +121,13 @@ def test_bad_input(bad, match):
     kwargs = dict(shared=bad.get("shared", shared), reduce=bad.get("reduce", "sum"))
     with pytest.raises((ValueError, TypeError), match=match):
         nassd_ext.slice_net(volume, weights, bad.get("dilations", dilations), **kwargs)
+
+
+def test_autocast_bf16():
+    """Under autocast the wrapper runs the slices in bfloat16, as autocast runs conv2d."""
+    volume, weights, dilations, shared = make_inputs("cpu", torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = nassd_ext.slice_net(volume, weights, dilations, shared)
+        want = reference.slice_net(volume, weights, dilations, shared)
+    assert got.dtype == want.dtype == torch.bfloat16
+    torch.testing.assert_close(got, want, **TOL[torch.bfloat16])

@@ -12,6 +12,8 @@ at::Tensor plane_sweep_projection(const at::Tensor& K_ref, const at::Tensor& K_s
   // In the source camera, w * K_src (R X_ref + t) = M p + w m with M = K_src R K_ref^-1 and
   // m = K_src t: the homography of the plane plus a translation term that vanishes at infinity.
   // K_ref^-1 is taken in closed form for K = [[fx,0,cx],[0,fy,cy],[0,0,1]] (DESIGN §2).
+  // Autocast must not touch these matmuls: the projection stays in opmath under autocast.
+  c10::impl::ExcludeDispatchKeyGuard no_autocast(c10::autocast_dispatch_keyset);
   auto Kr = K_ref.to(opmath);
   auto fx = Kr.select(1, 0).select(1, 0), fy = Kr.select(1, 1).select(1, 1);
   auto cx = Kr.select(1, 0).select(1, 2), cy = Kr.select(1, 1).select(1, 2);
