@@ -67,8 +67,9 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
                 def step(op, r=r, s=s, backward=backward, mode=mode, groups=groups, upstream=upstream):
                     out = op(r, s, K_ref, K_src, T, depths, mode=mode, groups=groups)
                     if backward:
-                        grad = upstream.setdefault("grad", torch.randn_like(out))
-                        torch.autograd.backward(out, grad)
+                        if "grad" not in upstream:
+                            upstream["grad"] = torch.randn_like(out)
+                        torch.autograd.backward(out, upstream["grad"])
                         r.grad = s.grad = None
 
                 with torch.set_grad_enabled(backward):
