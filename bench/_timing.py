@@ -100,9 +100,12 @@ def copy_bandwidth_gbs(device: torch.device, mbytes: int = 1024) -> float:
 
 
 def git_commit() -> str:
-    """Short hash of the checkout the benchmark runs from ("unknown" outside git)."""
+    """Short hash of the checkout the benchmark runs from: $NASSD_COMMIT, else git, else "unknown"."""
+    import os
     import subprocess
 
+    if os.environ.get("NASSD_COMMIT"):
+        return os.environ["NASSD_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, check=False, cwd=__file__.rsplit("/", 1)[0])

@@ -7,7 +7,7 @@
 #   bench.log      bench/bench_ops.py output                  ops.json    its results
 #   summary.txt    each step's exit status and seconds (also printed last)
 # Switches (environment): GPU_TESTS=0 skips the tests, GPU_BENCH=0 the benchmark, GPU_SANITIZER=1
-# adds the memcheck pass; PYTEST_ARGS replaces "-q -x"; BENCH_ARGS are added to bench_ops.py;
+# adds the memcheck pass (SANITIZER_K: its pytest -k expression, default cuda); PYTEST_ARGS replaces "-q -x"; BENCH_ARGS are added to bench_ops.py;
 # *_TIMEOUT (seconds) bound the steps so that the call ends inside its limit with its logs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -81,7 +81,7 @@ if [ "${GPU_SANITIZER:-0}" = 1 ]; then
     # shellcheck disable=SC2086
     step sanitizer "$OUT/sanitizer.log" "${SANITIZER_TIMEOUT:-240}" \
       env PYTORCH_NO_CUDA_MEMORY_CACHING=1 "$SAN" --tool memcheck --error-exitcode 1 \
-      --print-limit 20 "$PY" -m pytest -q -x -k cuda $OP_TESTS || true
+      --print-limit 20 "$PY" -m pytest -q -x -k "${SANITIZER_K:-cuda}" $OP_TESTS || true
   else
     echo "sanitizer skipped: compute-sanitizer '${SAN}', op tests '${OP_TESTS}'" | tee -a "$SUMMARY"
   fi

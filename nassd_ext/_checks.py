@@ -15,10 +15,15 @@ import torch
 _FLOAT = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
-def _is_tracing() -> bool:
-    # Value checks read tensor contents; under torch.compile/fake tensors there are none to read.
+def _reads_values(x: torch.Tensor) -> bool:
+    """Whether the value checks (finite pose, invertible K) read x.
+
+    They read tensor contents, so they run on CPU tensors only: on a GPU each read would stall
+    the stream (a host synchronisation per call), and under torch.compile there are no values.
+    The kernels stay safe without them: a non-finite projection samples zeros.
+    """
     compiler = getattr(torch, "compiler", None)
-    return bool(compiler is not None and compiler.is_compiling())
+    return x.device.type == "cpu" and not (compiler is not None and compiler.is_compiling())
 
 
 def tensor(name: str, x, dims: Sequence[int], what: str) -> torch.Tensor:
@@ -51,7 +56,7 @@ def intrinsics(name: str, K: torch.Tensor, b: int) -> None:
         raise ValueError(f"{name} must be (B,3,3) intrinsics, got shape {tuple(K.shape)}")
     batch(name, K, b, "one K per sample")
     floating(name, K)
-    if not _is_tracing():
+    if _reads_values(K):
         if not bool(torch.isfinite(K).all()):
             raise ValueError(f"{name} has non-finite entries")
         if bool(((K[:, 0, 0] == 0) | (K[:, 1, 1] == 0)).any()):
@@ -64,7 +69,7 @@ def pose(name: str, T: torch.Tensor, b: int) -> None:
         raise ValueError(f"{name} must be (B,4,4) or (B,3,4), got shape {tuple(T.shape)}")
     batch(name, T, b, "one pose per sample")
     floating(name, T)
-    if not _is_tracing() and not bool(torch.isfinite(T).all()):
+    if _reads_values(T) and not bool(torch.isfinite(T).all()):
         raise ValueError(f"{name} has non-finite entries (NaN or inf pose)")
 
 
@@ -98,9 +103,11 @@ def plane_sweep_volume(ref, src, K_ref, K_src, src_T_ref, depths, mode, groups) 
         raise ValueError(f"groups must be a positive divisor of the channels C={C}, got {groups}")
 
 
-def normalized_slice_sum(x) -> None:
+def normalized_slice_sum(x, eps=1e-12) -> None:
     tensor("x", x, (5,), "(B,S,C,H,W) slices")
     floating("x", x)
+    if not (math.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps must be finite and >= 0, got {eps}")
 
 
 def slice_net(volume, weights, dilations, shared, reduce) -> None:

@@ -65,7 +65,8 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
         The cost volume, in the dtype of ``ref``.
 
     Gradients flow to ``ref`` and ``src`` only: ``K_ref``, ``K_src``, ``src_T_ref`` and ``depths``
-    receive none. The pose check (finite entries) reads the pose, a host synchronisation on CUDA.
+    receive none. K and the pose are checked for finite values when they are CPU tensors (on a
+    GPU the check would synchronise every call; a non-finite projection samples zeros there).
 
     Example:
         >>> vol = plane_sweep_volume(f_ref, f_src, K4, K4, T, depths)  # (B,64,D,H,W) for C=32
@@ -89,7 +90,7 @@ def normalized_slice_sum(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """
     if _autocast_dtype(x) is not None:
         (x,) = _cast(torch.float32, x)
-    _checks.normalized_slice_sum(x)
+    _checks.normalized_slice_sum(x, eps)
     require()
     return torch.ops.nassd.normalized_slice_sum(x, float(eps))
 

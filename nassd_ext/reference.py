@@ -112,7 +112,7 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
 
 def normalized_slice_sum(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """``s / max(|s|, eps)`` with ``s = x.sum(1)``; see :func:`nassd_ext.normalized_slice_sum`."""
-    _checks.normalized_slice_sum(x)
+    _checks.normalized_slice_sum(x, eps)
     return F.normalize(x.to(_opmath(x.dtype)).sum(1), dim=1, eps=eps).to(x.dtype)
 
 

@@ -24,11 +24,12 @@ def write_tiny_data(root: Path) -> Path:
 
 
 def write_tiny_config(path: Path, data_dir: Path, out_dir: Path, **top) -> Path:
-    """A YAML config of the tiny model on ``data_dir`` (reference ops: no kernel needed)."""
+    """A YAML config of the tiny model on ``data_dir`` (reference ops, on the CPU, where runs repeat exactly)."""
     config = {"model": TINY_MODEL,
               "data": {"dataset": "synthetic", "path": str(data_dir), "batch_size": 2,
                        "num_sources": 2},
-              "out_dir": str(out_dir), "ops": "reference", "log_every": 1, **top}
+              "out_dir": str(out_dir), "ops": "reference", "log_every": 1, "device": "cpu",
+              **top}
     path.write_text(yaml.safe_dump(config))
     return path
 

@@ -305,8 +305,9 @@ class TestDepthNormalConsistency:
             f(depth, normal, K, reduction="max")
         bad_K = K.clone()
         bad_K[1, 0, 2] = float("nan")
-        with pytest.raises(ValueError, match="K has non-finite"):
-            f(depth, normal, bad_K)
+        if device.type == "cpu":  # value checks read CPU tensors only (no sync on a GPU)
+            with pytest.raises(ValueError, match="K has non-finite"):
+                f(depth, normal, bad_K)
         with pytest.raises(ValueError, match="beta"):
             f(depth, normal, K, beta=-1.0)
         with pytest.raises(ValueError, match="eps"):

@@ -108,7 +108,7 @@ class TestNormalizedSliceSum:
             nassd_ext.normalized_slice_sum(torch.zeros(1, 2, 3, 4, 5, dtype=torch.int64,
                                                        device=device))
         x = torch.zeros(1, 2, 3, 4, 5, device=device)
-        with pytest.raises(RuntimeError, match="eps"):
+        with pytest.raises(ValueError, match="eps"):
             nassd_ext.normalized_slice_sum(x, eps=-1.0)
         with pytest.raises(RuntimeError, match="grad must be"):
             torch.ops.nassd._normalized_slice_sum_backward(torch.zeros(1, 3, 4, 4, device=device),

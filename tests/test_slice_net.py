@@ -62,7 +62,8 @@ def test_gradcheck(device, reduce):
     def fn(volume, w0, w1, shared):
         return nassd_ext.slice_net(volume, [w0, w1], dilations, shared, 0.1, reduce, 2)
 
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5)
+    # cuDNN's float64 weight gradient sums in a varying order: allow that much nondeterminism.
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, nondet_tol=1e-12)
 
 
 def test_nnet_configuration(device):

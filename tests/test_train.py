@@ -14,10 +14,11 @@ def data_dir(tmp_path_factory):
 
 
 def tiny_config(data_dir, out_dir, **overrides) -> TrainConfig:
+    # CPU: exact repeatability needs deterministic kernels (cuDNN backward is not).
     values = {f"model.{k}": v for k, v in TINY_MODEL.items()}
     values.update({"data.path": str(data_dir), "data.batch_size": 2, "data.crop": [32, 32],
                    "ops": "reference", "out_dir": str(out_dir), "log_every": 1,
-                   "ckpt_every": 2, **overrides})
+                   "ckpt_every": 2, "device": "cpu", **overrides})
     return apply_overrides(TrainConfig(), values)
 
 
