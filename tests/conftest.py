@@ -3,6 +3,8 @@
 CPU tests always run; CUDA parameters are skipped without a GPU and run on one. A missing
 extension is an error, not a skip: the tests exist to check the kernels.
 """
+import os
+
 import pytest
 import torch
 
@@ -32,3 +34,11 @@ def noncontiguous(x: torch.Tensor) -> torch.Tensor:
     y = torch.empty(*x.shape[:-1], 2 * x.shape[-1], dtype=x.dtype, device=x.device)
     y[..., ::2] = x
     return y[..., ::2]
+
+
+@pytest.fixture
+def fresh_seed():
+    """A new seed on every run, printed so that a failure can be replayed with it."""
+    seed = int.from_bytes(os.urandom(4), "little")
+    print(f"fresh seed: {seed}")
+    return seed

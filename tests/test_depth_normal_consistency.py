@@ -105,6 +105,18 @@ class TestDepthNormalConsistency:
         assert got.dtype == dtype and got.shape == expected.shape
         torch.testing.assert_close(got.to(expected.dtype), expected, **TOL[dtype])
 
+    @pytest.mark.parametrize("reduction", REDUCTIONS)
+    def test_fresh_seed(self, device, reduction, fresh_seed):
+        """Forward and backward against the reference on inputs from a new seed each run."""
+        depth, normal, K, m = make_inputs(2, 9, 14, torch.float64, device, fresh_seed, mask="float")
+        results = []
+        for op in (nassd_ext.depth_normal_consistency, reference.depth_normal_consistency):
+            d, n = depth.detach().requires_grad_(), normal.detach().requires_grad_()
+            loss = op(d, n, K, m, reduction=reduction)
+            results.append((loss, *torch.autograd.grad(loss.sum(), (d, n))))
+        for got, want in zip(*results):
+            torch.testing.assert_close(got, want, **TOL[torch.float64])
+
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     @pytest.mark.parametrize("beta,scale", [(0.0, 100.0), (1.0, 100.0), (0.5, 1.0), (1e3, 10.0)])
     def test_forward_parameters(self, device, dtype, beta, scale):

@@ -388,3 +388,22 @@ def test_autocast_bf16(device, mode):
                                         mode, 2)
     assert got.dtype == torch.bfloat16
     torch.testing.assert_close(got, want, **TOL[torch.bfloat16])
+
+
+@pytest.mark.parametrize("mode, groups, per_pixel", list(_cases()))
+def test_fresh_seed_matches_reference(device, fresh_seed, mode, groups, per_pixel):
+    """Forward and backward against the reference on geometry drawn from a new seed each run."""
+    ref, src, *geometry = make_case(fresh_seed, per_pixel=per_pixel, device=device,
+                                    dtype=torch.float64, H=9, W=15, Hs=8, Ws=17)
+    outs, grads = [], []
+    for op in (nassd_ext.plane_sweep_volume, reference.plane_sweep_volume):
+        r, s = ref.detach().requires_grad_(), src.detach().requires_grad_()
+        out = op(r, s, *geometry, mode=mode, groups=groups)
+        upstream = torch.linspace(-1, 1, out.numel(), dtype=out.dtype, device=out.device)
+        outs.append(out)
+        grads.append(torch.autograd.grad((out * upstream.view_as(out)).sum(), (r, s),
+                                         allow_unused=True))
+    torch.testing.assert_close(outs[0], outs[1], **TOL[torch.float64])
+    for got, want, like in zip(grads[0], grads[1], (ref, src)):
+        want = torch.zeros_like(like) if want is None else want  # warp mode: no grad to ref
+        torch.testing.assert_close(got, want, **TOL[torch.float64])

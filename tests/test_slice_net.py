@@ -132,3 +132,11 @@ def test_autocast_bf16():
         want = reference.slice_net(volume, weights, dilations, shared)
     assert got.dtype == want.dtype == torch.bfloat16
     torch.testing.assert_close(got, want, **TOL[torch.bfloat16])
+
+
+@pytest.mark.parametrize("reduce", ["sum", "normalized_sum", "none"])
+def test_fresh_seed(device, reduce, fresh_seed):
+    volume, weights, dilations, shared = make_inputs(device, torch.float64, seed=fresh_seed)
+    torch.testing.assert_close(
+        nassd_ext.slice_net(volume, weights, dilations, shared, 0.1, reduce, 2),
+        reference.slice_net(volume, weights, dilations, shared, 0.1, reduce), **TOL[torch.float64])
