@@ -112,3 +112,30 @@ def git_commit() -> str:
         return out.stdout.strip() or "unknown"
     except OSError:
         return "unknown"
+
+
+def op_bench_main(op: str, doc: str, run, layout: str, default_sizes, argv=None,
+                  extra_columns: Sequence[str] = ()) -> None:
+    """The command line of one op's benchmark: parse sizes/dtype/device, run, print the table."""
+    import argparse
+
+    import nassd_ext
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--sizes", type=lambda s: parse_size(s, layout.count("x") + 1, layout),
+                        nargs="+", default=list(default_sizes),
+                        help=f"{layout} (default: {' '.join('x'.join(map(str, s)) for s in default_sizes)})")
+    parser.add_argument("--dtype", choices=sorted(DTYPES), default="float32")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--iters", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (torch default)")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is available")
+    rows = run(args.device, args.sizes, DTYPES[args.dtype], args.warmup, args.iters)
+    print(f"{op} on {args.device}: {device_name(args.device)}; torch {torch.__version__}; "
+          f"nassd_ext {nassd_ext.build_info().get('version')}")
+    print(format_rows(rows, extra=extra_columns))

@@ -8,7 +8,6 @@ normals facing the camera, a realistic K and a ground-truth-style validity mask.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from typing import Dict, List, Sequence, Tuple
@@ -71,23 +70,7 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--sizes", type=lambda s: _timing.parse_size(s, 3, "BxHxW"), nargs="+",
-                        default=list(DEFAULT_SIZES), help="BxHxW (default: 4x240x320)")
-    parser.add_argument("--dtype", choices=sorted(_timing.DTYPES), default="float32")
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--iters", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads (torch default)")
-    args = parser.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: no CUDA device is available")
-    rows = run(args.device, args.sizes, _timing.DTYPES[args.dtype], args.warmup, args.iters)
-    print(f"depth_normal_consistency on {args.device}: {_timing.device_name(args.device)}; "
-          f"torch {torch.__version__}; nassd_ext {nassd_ext.build_info().get('version')}")
-    print(_timing.format_rows(rows))
+    _timing.op_bench_main("depth_normal_consistency", __doc__, run, "BxHxW", DEFAULT_SIZES, argv, ())
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ memory allocated above the inputs.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -84,20 +83,7 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--sizes", type=lambda t: _timing.parse_size(t, 5, "BxCxDxHxW"), nargs="+",
-                        default=list(DEFAULT_SIZES), help="BxCxDxHxW (default: 1x32x64x120x160)")
-    parser.add_argument("--dtype", choices=sorted(_timing.DTYPES), default="float32")
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--iters", type=int, default=5)
-    args = parser.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: no CUDA device is available")
-    rows = run(args.device, args.sizes, _timing.DTYPES[args.dtype], args.warmup, args.iters)
-    print(f"plane_sweep_volume on {args.device}: {_timing.device_name(args.device)}; torch "
-          f"{torch.__version__}; nassd_ext {nassd_ext.build_info().get('version')}")
-    print(_timing.format_rows(rows, extra=["mode"]))
+    _timing.op_bench_main("plane_sweep_volume", __doc__, run, "BxCxDxHxW", DEFAULT_SIZES, argv, ("mode",))
 
 
 if __name__ == "__main__":
