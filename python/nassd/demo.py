@@ -27,7 +27,7 @@ from .data import write_synthetic_dataset
 from .datasets import ResizedDataset, build_dataset
 from .distributed import choose_device
 from .evaluate import EvalReport, evaluate_model, format_table, write_report
-from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png, tile
+from .pictures import colorize, depth_picture, image_picture, prediction_overview, save_png
 from .train import build_model, train
 from .viz import draw_all
 
@@ -72,13 +72,8 @@ def sample_pictures(out_dir: Path, name: str, limit: int):
         pictures = [image_picture(sample["ref_image"]), depth_picture(gt, vmin, vmax, valid),
                     depth_picture(depth, vmin, vmax), colorize(error, 0.0, 0.3)]
         captions = ["reference", "GT depth", "predicted depth", "rel. error 0-30%"]
-        if output.final_normal is not None:
-            pictures.append(normal_picture(output.final_normal[0]))
-            captions.append("predicted normal")
-        if "normal" in sample:
-            pictures.append(normal_picture(sample["normal"]))
-            captions.append("GT normal")
-        save_png(out_dir / f"{name}_{i:03d}.png", tile(pictures, captions, columns=3, scale=2))
+        save_png(out_dir / f"{name}_{i:03d}.png",
+                 prediction_overview(pictures, captions, output, sample, scale=2))
 
     return draw
 

@@ -109,6 +109,18 @@ def tile(pictures: Sequence[np.ndarray], captions: Sequence[str] = (), columns: 
     return np.asarray(canvas)
 
 
+def prediction_overview(pictures: list, captions: list, output, sample: dict,
+                        scale: int) -> np.ndarray:
+    """The depth ``pictures`` of one sample followed by its predicted and GT normals, tiled."""
+    if output.final_normal is not None:
+        pictures.append(normal_picture(output.final_normal[0]))
+        captions.append("predicted normal")
+    if "normal" in sample:
+        pictures.append(normal_picture(sample["normal"]))
+        captions.append("GT normal")
+    return tile(pictures, captions, columns=3, scale=scale)
+
+
 def line_plot(series: Sequence[Sequence[float]], colors: Sequence[tuple] = ((31, 119, 180),),
               markers: Sequence[float] = (), title: str = "", xlabel: str = "",
               size: tuple[int, int] = (200, 320)) -> np.ndarray:

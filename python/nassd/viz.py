@@ -29,7 +29,7 @@ from .distributed import choose_device
 from .evaluate import parse_data_option, run_model, to_device
 from .models import voxel_coordinates
 from .pictures import (colorize, depth_picture, image_picture, line_plot, normal_picture,
-                       save_png, tile)
+                       prediction_overview, save_png, tile)
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -92,14 +92,8 @@ def draw_all(model, sample: dict, out_dir: Path, device: torch.device, ops: str,
                 depth_picture(gt, mask=valid), depth_picture(depth),
                 colorize(error, 0.0, float(gt[valid].mean()) * 0.2 if valid.any() else 1.0)]
     captions = ["reference", "GT depth", "predicted depth", "|error| (0-20% mean)"]
-    if output.final_normal is not None:
-        pictures.append(normal_picture(output.final_normal[0]))
-        captions.append("predicted normal")
-    if "normal" in sample:
-        pictures.append(normal_picture(sample["normal"]))
-        captions.append("GT normal")
-    written.append(save_png(out_dir / "overview.png", tile(pictures, captions, columns=3,
-                                                                  scale=zoom)))
+    written.append(save_png(out_dir / "overview.png",
+                            prediction_overview(pictures, captions, output, sample, scale=zoom)))
 
     k_star = gt_plane.round().long().clamp(0, D - 1)
     offsets = []
