@@ -40,10 +40,11 @@ def test_crop_keeps_projection_and_content_together(scale, top, left):
         X = torch.linalg.solve(K2, torch.tensor([u2, v2, 1.0], dtype=torch.float64)) * 3.0
         p = K @ X
         u, v = float(p[0] / p[2]), float(p[1] / p[2])
-        # ... where the original image shows the same content (bilinear lookup)
+        # ... where the original image shows the same content (bilinear lookup; a downscale
+        # is antialiased, which blurs these smooth images by up to ~3e-3)
         grid = torch.tensor([[[[u / (W - 1) * 2 - 1, v / (H - 1) * 2 - 1]]]])
         old = torch.nn.functional.grid_sample(sample["ref_image"][None], grid, align_corners=True)
-        torch.testing.assert_close(out["ref_image"][:, v2, u2], old.flatten(), atol=2e-3, rtol=0)
+        torch.testing.assert_close(out["ref_image"][:, v2, u2], old.flatten(), atol=4e-3, rtol=0)
         # nearest-neighbour maps carry the exact ground truth of the nearest original pixel
         for key in ("depth", "normal", "labels"):
             torch.testing.assert_close(out[key][:, v2, u2], sample[key][:, round(v), round(u)])

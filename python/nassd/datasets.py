@@ -1,4 +1,4 @@
-"""Data sets by name for the command line, evaluation-time resizing, and reproducible sampling.
+"""Data sets by name for the command line, network-size samples, and reproducible sampling.
 
 Training draws an endless, seeded stream of ``(epoch, index)`` keys (:class:`SampleStream`,
 a ``DistributedSampler`` per epoch), and :class:`AugmentedDataset` seeds each sample's random
@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 import torch
-import torch.nn.functional as F
 
 from .data import (Compose, DemonDataset, Kitti2015Dataset, PhotometricJitter, RandomScaleCrop,
                    ScanNetDataset, SceneFlowDataset)
+from .data.resample import pad_sample, resize_sample
 
 STEREO_DATASETS = ("sceneflow", "kitti")
 
@@ -66,34 +66,6 @@ def build_dataset(name: str, path: str | Path, split: str = "train",
     raise ValueError(f"unknown dataset {name!r}")
 
 
-def resize_sample(sample: dict, size: tuple[int, int]) -> dict:
-    """Resize a sample to ``size`` = (H, W) for a network's input, K following.
-
-    Images are resampled with antialiasing (a large downscale would alias otherwise), per-pixel
-    ground truth by nearest neighbour (no depth invented across edges). K maps pixel centres to
-    pixel centres at the corners (DESIGN §2): ``u' = u (W' - 1) / (W - 1)``.
-    """
-    height, width = sample["ref_image"].shape[-2:]
-    if (height, width) == tuple(size):
-        return sample
-    new_h, new_w = size
-    out = dict(sample)
-    images = torch.cat([sample["ref_image"][None], sample["src_images"]])
-    images = F.interpolate(images, size=size, mode="bilinear", align_corners=True,
-                           antialias=True).clamp(0, 1)
-    out["ref_image"], out["src_images"] = images[0], images[1:]
-    rows = torch.round(torch.linspace(0, height - 1, new_h)).long()
-    cols = torch.round(torch.linspace(0, width - 1, new_w)).long()
-    for key in ("depth", "normal", "labels"):
-        if key in sample:
-            out[key] = sample[key][:, rows[:, None], cols[None, :]]
-    K = sample["K"].clone()
-    K[0] *= (new_w - 1) / (width - 1)
-    K[1] *= (new_h - 1) / (height - 1)
-    out["K"] = K
-    return out
-
-
 def network_size(height: int, width: int, multiple: int = 4,
                  max_size: Optional[tuple[int, int]] = None) -> tuple[int, int]:
     """The input size for an image: ``max_size`` if given, else rounded down to ``multiple``."""
@@ -102,8 +74,20 @@ def network_size(height: int, width: int, multiple: int = 4,
     return height - height % multiple, width - width % multiple
 
 
+def padded_size(height: int, width: int, multiple: int = 4) -> tuple[int, int]:
+    """The smallest size of multiples of ``multiple`` that holds an image of (height, width)."""
+    return -(-height // multiple) * multiple, -(-width // multiple) * multiple
+
+
 class ResizedDataset(torch.utils.data.Dataset):
-    """A data set whose samples are resized to a fixed size (or to multiples of 4)."""
+    """Samples brought to a size the network accepts.
+
+    With ``size`` every sample is resized to it (resample.py; scores are then those of the
+    resized grid). Without, every view is padded at the bottom and right to multiples of 4
+    with no ground truth in the padding (:func:`~nassd.data.resample.pad_sample`), so the
+    network predicts at the native resolution and metrics are those of the original pixel grid
+    (the benchmarks' protocol, e.g. KITTI's 1242x375 is predicted at 1244x376).
+    """
 
     def __init__(self, base: torch.utils.data.Dataset, size: Optional[tuple[int, int]] = None):
         self.base, self.size = base, size
@@ -113,8 +97,9 @@ class ResizedDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict:
         sample = self.base[index]
-        size = network_size(*sample["ref_image"].shape[-2:], max_size=self.size)
-        return resize_sample(sample, size)
+        if self.size is not None:
+            return resize_sample(sample, self.size)
+        return pad_sample(sample, padded_size(*sample["ref_image"].shape[-2:]))
 
 
 class AugmentedDataset(torch.utils.data.Dataset):

@@ -9,52 +9,26 @@ not flip, so the one exact geometric path (scale + crop with K updated) is all t
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
-_PER_PIXEL = ("depth", "normal", "labels")
+from .resample import crop_sample, resize_sample
 
 
 def scale_and_crop(sample: dict, scale: float, top: int, left: int, size: tuple[int, int]) -> dict:
     """Resize every view by ``scale``, then crop ``size`` = (h, w) at (top, left); K follows.
 
-    Resizing maps pixel centres to pixel centres at the corners (DESIGN §2, align_corners=True):
-    ``u' = u * sx`` with ``sx = (W' - 1) / (W - 1)``, so ``fx' = sx fx`` and ``cx' = sx cx``;
-    cropping shifts ``cx' -= left``, ``cy' -= top``. Images are resampled bilinearly, and depth,
-    normals and labels by nearest neighbour (so no depth is invented across an edge).
-
-    Downscaling (scale < 1) is not low-pass filtered first, so keep it mild.
+    The resize and the crop are resample.py's (one convention for images, ground truth and K);
+    the resized size is (round(scale H), round(scale W)), and K follows that size exactly.
 
     Args:
         sample: a sample dict; all views share one K, so all views get the same resize and crop.
-        scale: resize factor; the resized size is round(scale * H), round(scale * W).
+        scale: resize factor.
         top, left: crop corner in the resized image. size: crop (h, w).
     Returns:
         A new sample dict; poses are unchanged.
     """
     height, width = sample["ref_image"].shape[-2:]
     new_h, new_w = round(scale * height), round(scale * width)
-    h, w = size
-    if not (0 <= top <= new_h - h and 0 <= left <= new_w - w):
-        raise ValueError(f"crop {size} at ({top}, {left}) does not fit the resized {(new_h, new_w)}")
-    sy, sx = (new_h - 1) / (height - 1), (new_w - 1) / (width - 1)
-    out = dict(sample)
-    images = torch.cat([sample["ref_image"][None], sample["src_images"]])
-    images = F.interpolate(images, size=(new_h, new_w), mode="bilinear", align_corners=True)
-    images = images[..., top:top + h, left:left + w]
-    out["ref_image"], out["src_images"] = images[0], images[1:]
-    # nearest neighbour under the same mapping: output pixel u' reads input pixel round(u' / sx)
-    rows = torch.round(torch.arange(top, top + h, dtype=torch.float64) / sy).long()
-    cols = torch.round(torch.arange(left, left + w, dtype=torch.float64) / sx).long()
-    for key in _PER_PIXEL:
-        if key in sample:
-            out[key] = sample[key][:, rows[:, None], cols[None, :]]
-    K = sample["K"].clone()
-    K[0] *= sx
-    K[1] *= sy
-    K[0, 2] -= left
-    K[1, 2] -= top
-    out["K"] = K
-    return out
+    return crop_sample(resize_sample(sample, (new_h, new_w)), top, left, size)
 
 
 class RandomScaleCrop:
