@@ -90,7 +90,8 @@ def test_nas_normals_of_either_sign_decode_facing_the_camera(synthetic, tmp_path
     flipped[:, :, ::2] *= -1                   # NAS files carry no sign convention
     flipped[:, :5, :5] = 0                     # and zeros for "no normal"
     write_nas_normal(nas_normal_path(scene, "0000"), flipped)
-    decoded = DemonDataset([scene])[0]["normal"]
+    with pytest.warns(UserWarning, match="3 of 4 samples have no normal file"):
+        decoded = DemonDataset([scene])[0]["normal"]
     assert (decoded[:, :5, :5] == 0).all()
     assert angle_degrees(decoded, exact)[5:, 5:].max() < 0.2
 

@@ -61,6 +61,7 @@ class DataConfig:
     crop: Optional[tuple] = None          # (h, w) random crop, K updated
     scale_range: tuple = (1.0, 1.25)      # random resize before the crop
     jitter: bool = True                   # photometric jitter (one draw per sample)
+    require_normals: bool = False         # a sample without a normal file is an error
     batch_size: int = 4                   # per process
     workers: int = 0
 

@@ -36,13 +36,16 @@ def demon_scenes(root: Path, split: str) -> list[Path]:
 
 
 def build_dataset(name: str, path: str | Path, split: str = "train",
-                  num_sources: Optional[int] = 2, transform=None) -> torch.utils.data.Dataset:
+                  num_sources: Optional[int] = 2, transform=None,
+                  require_normals: bool = False) -> torch.utils.data.Dataset:
     """The data set ``name`` (config.DATASETS) at ``path``; a missing path is named in the error.
 
-    ``synthetic`` and ``demon`` read the DeMoN layout (``nassd synth`` writes it); ``scannet``
-    takes a folder of SensReader scene folders; ``sceneflow`` the root holding
-    ``frames_finalpass`` (``split`` selects ``TRAIN``/``TEST``); ``kitti`` the 2015
-    ``training`` folder.
+    ``synthetic`` and ``demon`` read the DeMoN layout (``nassd synth`` writes it) with NAS
+    normals where present; ``scannet`` takes a folder of SensReader scene folders;
+    ``sceneflow`` the root holding ``frames_finalpass`` (``split`` selects ``TRAIN``/``TEST``);
+    ``kitti`` the 2015 ``training`` folder. ``require_normals``: every sample must carry
+    normals (only the DeMoN-layout readers have any). Each data set's
+    ``samples_with_normals`` says how many do.
     """
     if not str(path):
         raise ValueError(f"dataset {name!r} needs a path (--data-path)")
@@ -52,7 +55,10 @@ def build_dataset(name: str, path: str | Path, split: str = "train",
         raise FileNotFoundError(f"--data-path {root}: no such folder for dataset {name!r}{hint}")
     if name in ("synthetic", "demon"):
         return DemonDataset(demon_scenes(root, split), num_sources=num_sources,
-                            transform=transform)
+                            transform=transform, require_normals=require_normals)
+    if require_normals:
+        raise ValueError(f"--require-normals: data set {name!r} has no normal files "
+                         "(only the DeMoN layout carries normals)")
     if name == "scannet":
         scenes = sorted(p for p in root.iterdir() if (p / "color").is_dir())
         if not scenes:

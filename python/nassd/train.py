@@ -150,7 +150,11 @@ class _Trainer:
         np.random.seed(config.seed + context.rank)
 
         self.base = build_dataset(config.data.dataset, config.data.path, config.data.split,
-                                  config.data.num_sources)
+                                  config.data.num_sources,
+                                  require_normals=config.data.require_normals)
+        if context.is_main:
+            print(f"{self.base.samples_with_normals} of {len(self.base)} training samples "
+                  "carry normals")
         dataset = AugmentedDataset(self.base, config.seed, config.data.crop,
                                    config.data.scale_range, config.data.jitter)
         per_step = config.data.batch_size * config.accumulate
@@ -366,6 +370,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
     parser.add_argument("--data-path", help="data set folder")
     parser.add_argument("--num-sources", type=int, help="source views per sample")
+    parser.add_argument("--require-normals", action="store_true", default=None,
+                        help="make a training sample without a normal file an error")
     parser.add_argument("--crop", type=parse_size, help="random crop HxW (multiples of 4)")
     parser.add_argument("--batch-size", type=int, help="samples per process and micro-batch")
     parser.add_argument("--accumulate", type=int, help="micro-batches per optimizer step")
@@ -405,6 +411,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     flags = {
         "model.stage": args.stage, "init_from": args.init_from, "data.dataset": args.dataset,
         "data.path": args.data_path, "data.num_sources": args.num_sources,
+        "data.require_normals": args.require_normals,
         "data.crop": list(args.crop) if args.crop else None, "data.batch_size": args.batch_size,
         "accumulate": args.accumulate, "data.workers": args.workers,
         "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,

@@ -8,7 +8,9 @@ Layout::
     <root>/<scene>/cam.txt          3x3 K in pixels, shared by the frames
     <root>/<scene>/poses.txt        one line per frame: row-major 3x4 world-to-camera [R|t]
     <root>/<scene>/NNNN_labels.npy  optional (H, W) uint8 region flags (sample.LABEL_*)
-    <root>/new_normals/<scene>/NNNN_normal.npy   optional normals, NAS format (normal_files.py)
+    <root>/../new_normals/<scene>/NNNN_normal.npy  optional normals, NAS format, as the NAS
+                                    release extracts them beside train/ and test/ ...
+    <root>/new_normals/<scene>/NNNN_normal.npy     ... or inside the root (nassd synth)
 
 Each frame in turn is the reference; its sources are the scene's other frames, or the
 ``num_sources`` best of them by the view-selection score (view_selection.py), scored with points
@@ -28,7 +30,7 @@ import torch
 
 from .geometry import relative_pose, to_homogeneous_pose
 from .io import PathLike, read_matrix, read_npy, read_text_rows
-from .normal_files import nas_normal_path, read_nas_normal
+from .normal_files import find_nas_normal, nas_normal_dirs, read_nas_normal
 from .sample import load_image, make_sample
 from .view_selection import points_from_depth, select_source_views
 
@@ -89,12 +91,21 @@ class DemonDataset(torch.utils.data.Dataset):
             an integer takes the S best by view score, and frames with fewer candidates are
             skipped with a warning.
         transform: called on each sample dict (e.g. augment.RandomScaleCrop).
+        require_normals: make a sample without a normal file an error (below).
 
     Frames with a non-finite pose are skipped with a warning, as references and as sources.
+
+    Normals: a data set that has a ``new_normals`` folder (either place of
+    :func:`~nassd.data.normal_files.nas_normal_dirs`) should have a normal file for every
+    sample. Samples without one are counted and reported in a warning (an error with
+    ``require_normals``, which also makes a data set without normals an error); they yield a
+    zero normal map ("no normal"), so batches still collate. ``samples_with_normals`` is the
+    number of samples that carry normals.
     """
 
     def __init__(self, source: PathLike | Sequence[PathLike], split: str = "train",
-                 num_sources: int | None = None, transform: Callable[[dict], dict] | None = None):
+                 num_sources: int | None = None, transform: Callable[[dict], dict] | None = None,
+                 require_normals: bool = False):
         if isinstance(source, (str, Path)):
             scene_dirs = scene_list(source, split)
         else:
@@ -109,6 +120,28 @@ class DemonDataset(torch.utils.data.Dataset):
             self._index(scene)
         if num_sources is None and len({len(s[2]) for s in self.samples}) > 1:
             raise ValueError("scenes give different numbers of source frames; pass num_sources")
+        self.normal_files = [find_nas_normal(scene.path, scene.frames[ref])
+                             for scene, ref, _ in self.samples]
+        self.samples_with_normals = sum(path is not None for path in self.normal_files)
+        self._check_normals(require_normals)
+
+    def _check_normals(self, required: bool) -> None:
+        """Count the samples that should have a normal file and have none; warn or raise."""
+        expected = {scene.path: any(d.parent.is_dir() for d in nas_normal_dirs(scene.path))
+                    for scene in self.scenes}
+        missing = [i for i, (path, (scene, _, _)) in enumerate(zip(self.normal_files, self.samples))
+                   if path is None and (required or expected[scene.path])]
+        if not missing:
+            return
+        scene, ref, _ = self.samples[missing[0]]
+        places = " or ".join(str(d / f"{scene.frames[ref]}_normal.npy")
+                             for d in nas_normal_dirs(scene.path))
+        message = (f"{len(missing)} of {len(self.samples)} samples have no normal file "
+                   f"(the first: {places})")
+        if required:
+            raise FileNotFoundError(f"{message}; every sample needs one (--require-normals)")
+        warnings.warn(f"{message}; they train without normal supervision "
+                      "(--require-normals makes this an error)", stacklevel=3)
 
     def _index(self, scene: DemonScene) -> None:
         finite = [bool(np.isfinite(P).all()) for P in scene.poses]
@@ -147,14 +180,20 @@ class DemonDataset(torch.utils.data.Dataset):
                 raise ValueError(f"{scene.images[candidates[c]]}: size {tuple(image.shape[-2:])} "
                                  f"differs from the reference's {size}")
             src_images.append(image)
-        frame = scene.frames[ref]
-        normal_path = nas_normal_path(scene.path, frame)
-        labels_path = scene.path / f"{frame}_labels.npy"
+        labels_path = scene.path / f"{scene.frames[ref]}_labels.npy"
         sample = make_sample(
             ref_image, torch.stack(src_images), K, poses[chosen], depth,
-            normal=read_nas_normal(normal_path, K, size) if normal_path.is_file() else None,
+            normal=self._normal(index, K, size),
             labels=self._labels(labels_path, size) if labels_path.is_file() else None)
         return self.transform(sample) if self.transform is not None else sample
+
+    def _normal(self, index: int, K: torch.Tensor, size: tuple[int, int]) -> torch.Tensor | None:
+        """The sample's normals; zeros ("no normal") for a sample without a file in a data set
+        with normals, so that every sample of a batch has the key."""
+        path = self.normal_files[index]
+        if path is not None:
+            return read_nas_normal(path, K, size)
+        return torch.zeros(3, *size) if self.samples_with_normals else None
 
     @staticmethod
     def _depth(scene: DemonScene, ref: int, size: tuple[int, int]) -> torch.Tensor:

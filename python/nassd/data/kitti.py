@@ -58,6 +58,8 @@ class Kitti2015Dataset(torch.utils.data.Dataset):
         transform: called on each sample dict.
     """
 
+    samples_with_normals = 0          # no ground-truth normals in this data set
+
     def __init__(self, root: PathLike, transform: Callable[[dict], dict] | None = None):
         self.root = Path(root)
         image_dir = self.root / "image_2"

@@ -1,7 +1,10 @@
 """Normal maps on disk in the format of the NAS release.
 
-NAS stores ``new_normals/<scene>/<NNNN>_normal.npy`` next to the scene folders: a (H, W, 3)
-float16 array of ``(n + 1) / 2``, with no promise about the sign of n. Decoding maps it to
+NAS stores ``new_normals/<scene>/<NNNN>_normal.npy``: a (H, W, 3) float16 array of
+``(n + 1) / 2``, with no promise about the sign of n. The release extracts ``new_normals/``
+beside the split folders ``train/`` and ``test/`` (its loader reads ``./dataset/new_normals/``
+for scenes under ``./dataset/train/``); ``nassd synth`` writes it inside the data set root.
+Readers look in both places (:func:`nas_normal_dirs`). Decoding maps it to
 DESIGN.md §2: ``n = 2 x - 1``, renormalised, and negated where ``n · ray > 0`` (ray = K^-1 (u, v, 1)
 is the viewing ray) so that every normal faces the camera. Entries whose decoded length is far
 from 1 (e.g. a stored 0, which decodes to (-1, -1, -1)) and the encoding of a zero normal
@@ -20,9 +23,28 @@ from .io import PathLike, read_npy
 
 
 def nas_normal_path(scene_dir: PathLike, frame: str) -> Path:
-    """``<root>/new_normals/<scene>/<frame>_normal.npy`` for ``scene_dir = <root>/<scene>``."""
+    """``<root>/new_normals/<scene>/<frame>_normal.npy`` for ``scene_dir = <root>/<scene>``:
+    where ``nassd synth`` writes a frame's normals (inside the data set root)."""
     scene_dir = Path(scene_dir)
     return scene_dir.parent / "new_normals" / scene_dir.name / f"{frame}_normal.npy"
+
+
+def nas_normal_dirs(scene_dir: PathLike) -> tuple[Path, Path]:
+    """The folders that may hold the normals of ``scene_dir = <split>/<scene>``, in search
+    order: ``<split>/../new_normals/<scene>`` (the NAS release, beside ``train/`` and
+    ``test/``) and ``<split>/new_normals/<scene>`` (:func:`nas_normal_path`)."""
+    scene_dir = Path(scene_dir)
+    return (scene_dir.parent.parent / "new_normals" / scene_dir.name,
+            scene_dir.parent / "new_normals" / scene_dir.name)
+
+
+def find_nas_normal(scene_dir: PathLike, frame: str) -> Path | None:
+    """The first existing ``<frame>_normal.npy`` of :func:`nas_normal_dirs`, or None."""
+    for folder in nas_normal_dirs(scene_dir):
+        path = folder / f"{frame}_normal.npy"
+        if path.is_file():
+            return path
+    return None
 
 
 def write_nas_normal(path: PathLike, normal: torch.Tensor) -> None:

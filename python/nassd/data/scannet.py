@@ -46,6 +46,8 @@ class ScanNetDataset(torch.utils.data.Dataset):
         transform: called on each sample dict.
     """
 
+    samples_with_normals = 0          # no ground-truth normals in this data set
+
     def __init__(self, scene_dirs: Sequence[PathLike], num_sources: int = 2, frame_step: int = 10,
                  search_radius: int = 5, transform: Callable[[dict], dict] | None = None):
         if num_sources < 1 or frame_step < 1 or search_radius < 1:

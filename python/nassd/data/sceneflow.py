@@ -30,6 +30,8 @@ class SceneFlowDataset(torch.utils.data.Dataset):
     The principal point is the image centre, ((W - 1) / 2, (H - 1) / 2) (479.5, 269.5 at 960x540).
     """
 
+    samples_with_normals = 0          # no ground-truth normals in this data set
+
     def __init__(self, root: PathLike, subset: str = "", focal: float = 1050.0,
                  baseline: float = 1.0, transform: Callable[[dict], dict] | None = None):
         self.root = Path(root)
