@@ -1,4 +1,5 @@
-"""Test helpers for the data tests: an independent pure-torch inverse warp and image metrics."""
+"""Test helpers for the data tests: an independent pure-torch inverse warp, image metrics and
+the KITTI devkit's D1."""
 
 from __future__ import annotations
 
@@ -66,3 +67,15 @@ def smooth_interior(depth: torch.Tensor, normal: torch.Tensor, window: int = 7,
             ok &= (nn * centre_n).sum(0) > cos_limit
     mask[inner] = ok & (centre_z > 0)
     return mask
+
+
+def devkit_d1(disparities):
+    """KITTI 2015 devkit D1 over a data set: outliers (> 3 px and > 5 %) of all images over the
+    valid pixels (gt > 0) of all images."""
+    outliers = valid = 0
+    for pred, gt in disparities:
+        known = gt > 0
+        error = (pred - gt).abs()
+        outliers += int(((error > 3) & (error > 0.05 * gt) & known).sum())
+        valid += int(known.sum())
+    return 100.0 * outliers / valid

@@ -3,10 +3,13 @@ import pytest
 import torch
 from PIL import Image
 
-from data_helpers import mean_abs_error, warp_to_reference
+from data_helpers import devkit_d1, mean_abs_error, warp_to_reference
 from nassd.data.io import write_pfm, write_png16
 from nassd.data.kitti import Kitti2015Dataset, read_kitti_calibration
 from nassd.data.sceneflow import SceneFlowDataset
+from nassd.datasets import ResizedDataset
+from nassd.evaluate import evaluate_model
+from nassd.models.mvdnet import MVDNetOutput
 
 H, W, SHIFT = 40, 64, 4
 P_RECT_02 = "7.215377e+02 0 6.095593e+02 4.485728e+01 0 7.215377e+02 1.728540e+02 2.163791e-01 0 0 1 2.745884e-03"
@@ -111,3 +114,76 @@ def test_kitti_bad_calibration_and_sizes(tmp_path):
     (tmp_path / "c" / "calib_cam_to_cam" / "000000.txt").unlink()
     with pytest.raises(FileNotFoundError, match="000000.txt"):
         Kitti2015Dataset(tmp_path / "c")[0]
+
+
+# The tests below write every file themselves, in the data sets' own formats.
+
+def write_pfm_bytes(path, disparity):
+    """SceneFlow's PFM: "Pf", "W H", a negative scale (little-endian), rows bottom to top."""
+    height, width = disparity.shape
+    header = f"Pf\n{width} {height}\n-1.0\n".encode()
+    path.write_bytes(header + np.ascontiguousarray(disparity[::-1], dtype="<f4").tobytes())
+
+
+def test_sceneflow_driving_15mm_scenes_have_a_450_px_focal_length(tmp_path):
+    left, right = textured_pair()
+    for lens in ("15mm_focallength", "35mm_focallength"):
+        part = f"TRAIN/{lens}/scene_forwards/fast"
+        for side, image in (("left", left), ("right", right)):
+            (tmp_path / "frames_finalpass" / part / side).mkdir(parents=True)
+            Image.fromarray(image).save(tmp_path / "frames_finalpass" / part / side / "0001.png")
+        (tmp_path / "disparity" / part / "left").mkdir(parents=True)
+        write_pfm_bytes(tmp_path / "disparity" / part / "left" / "0001.pfm",
+                        np.full((H, W), float(SHIFT), np.float32))
+    dataset = SceneFlowDataset(tmp_path, subset="TRAIN")
+    assert [p.parts[-5] for p in dataset.lefts] == ["15mm_focallength", "35mm_focallength"]
+    for sample, focal in zip(dataset, (450.0, 1050.0)):
+        assert sample["K"][0, 0] == focal and sample["K"][1, 1] == focal
+        torch.testing.assert_close(sample["depth"], torch.full((1, H, W), focal / SHIFT))
+        error, valid = right_to_left_error(sample)     # the pair still lines up
+        assert valid.float().mean() > 0.9 and error < 1e-5
+    assert SceneFlowDataset(tmp_path, subset="TRAIN", focal=1050.0)[0]["K"][0, 0] == 1050.0
+
+
+class ConstantDisparity(torch.nn.Module):
+    """Predicts one disparity everywhere (depth f b / d); checks that it gets a size the
+    network accepts."""
+
+    disparity = 10.0
+
+    def forward(self, ref_image, src_images, K, src_T_ref, return_probability=False):
+        assert ref_image.shape[-2] % 4 == 0 and ref_image.shape[-1] % 4 == 0
+        focal_baseline = K[:, 0, 0] * -src_T_ref[:, 0, 0, 3]
+        depth = (focal_baseline / self.disparity).view(-1, 1, 1, 1)
+        depth = depth.expand(ref_image.shape[0], 1, *ref_image.shape[-2:])
+        return MVDNetOutput(depth_init=depth, depth=depth)
+
+
+def test_kitti_is_scored_at_native_resolution_with_the_devkits_d1(tmp_path):
+    # KITTI's 1242x375 is no multiple of 4; nor is this 42x15. Two images with different
+    # numbers of valid pixels, 16-bit PNG disparity * 256 written here with PIL.
+    height, width = 15, 42
+    rng = np.random.default_rng(7)
+    calib = f"P_rect_02: {P_RECT_02}\nP_rect_03: {P_RECT_03}\n"
+    for folder in ("image_2", "image_3", "disp_occ_0", "calib_cam_to_cam"):
+        (tmp_path / folder).mkdir()
+    truths = []
+    for index, density in ((0, 0.2), (1, 0.9)):
+        name = f"{index:06d}_10.png"
+        for folder in ("image_2", "image_3"):
+            Image.fromarray(rng.integers(0, 255, (height, width, 3), dtype=np.uint8)).save(
+                tmp_path / folder / name)
+        encoded = np.round(rng.uniform(5, 20, (height, width)) * 256).astype(np.uint16)
+        encoded[rng.random((height, width)) > density] = 0
+        Image.fromarray(encoded).save(tmp_path / "disp_occ_0" / name)     # mode I;16
+        (tmp_path / "calib_cam_to_cam" / f"{index:06d}.txt").write_text(calib)
+        truths.append(torch.from_numpy(encoded.astype(np.float64) / 256.0))
+    dataset = ResizedDataset(Kitti2015Dataset(tmp_path))
+    report = evaluate_model(ConstantDisparity(), dataset, torch.device("cpu"), (0.5, 32.0),
+                            stereo=True, progress=False)
+    summary = report.summary["all"]
+    predictions = [(torch.full_like(gt, ConstantDisparity.disparity), gt) for gt in truths]
+    assert summary["disparity_pixels"] == sum(int((gt > 0).sum()) for gt in truths)
+    epe = [float((p - gt).abs()[gt > 0].mean()) for p, gt in predictions]
+    assert summary["epe"] == pytest.approx(sum(epe) / 2, rel=1e-5)
+    assert summary["d1_pct"] == pytest.approx(devkit_d1(predictions), rel=1e-5)

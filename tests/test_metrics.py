@@ -4,6 +4,7 @@ import math
 import pytest
 import torch
 
+from data_helpers import devkit_d1
 from nassd.evaluate import score_sample
 from nassd.metrics import (AngleHistogram, MetricAggregator, depth_metrics, disparity_metrics,
                            normal_angles, normal_metrics)
@@ -115,3 +116,57 @@ def test_score_sample_regions_and_disparity():
     # disparity f b / z: gt 50, 25, 10; pred 50, 20, 10 -> errors 0, 5, 0
     assert groups["all"][0]["epe"] == pytest.approx(5 / 3)
     assert groups["all"][0]["d1_pct"] == pytest.approx(100 / 3)
+
+
+def test_d1_is_pooled_over_the_pixels_of_all_images_as_the_devkit_does():
+    # 100 px with 50 outliers and 10,000 px with none: the devkit gives 50 / 10100 = 0.495 %,
+    # a mean of per-image values 25 %.
+    small_gt, large_gt = torch.full((10, 10), 20.0), torch.full((100, 100), 20.0)
+    small_pred = small_gt.clone()
+    small_pred.view(-1)[:50] = 30.0
+    images = [(small_pred, small_gt), (large_gt.clone(), large_gt)]
+    aggregator = MetricAggregator()
+    for pred, gt in images:
+        aggregator.add("all", disparity_metrics(pred, gt, gt > 0))
+    summary = aggregator.summary()["all"]
+    assert summary["d1_pct"] == pytest.approx(devkit_d1(images), rel=1e-12)
+    assert summary["d1_pct"] == pytest.approx(100 * 50 / 10100, rel=1e-12)
+    assert summary["disparity_pixels"] == 10100 and summary["images"] == 2
+    assert summary["epe"] == pytest.approx((50 * 10 / 100 + 0) / 2)      # EPE: per-image mean
+
+
+def test_disparity_is_scored_at_every_valid_pixel_whatever_its_depth():
+    # f b = 50: ground truth at 0.1 m (disparity 500) and 200 m (0.25 px) lies outside the
+    # sweep range [0.5, 10] but is valid stereo ground truth; 0 and NaN are not.
+    gt = torch.tensor([[[0.1, 200.0, 2.0, 0.0, float("nan")]]])
+    pred = torch.tensor([[[0.125, 100.0, 2.0, 1.0, 1.0]]])
+    K = torch.tensor([[100.0, 0, 2.0], [0, 100.0, 0], [0, 0, 1]])
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = -0.5
+    values, _ = score_sample(pred, None, {"depth": gt, "K": K, "src_T_ref": T}, (0.5, 10.0),
+                             stereo=True)["all"]
+    # disparities: gt 500, 0.25, 25; pred 400, 0.5, 25 -> errors 100, 0.25, 0
+    assert values["epe"] == pytest.approx((100 + 0.25 + 0) / 3)
+    assert values["disparity_pixels"] == 3
+    assert values["d1_pct"] == pytest.approx(100 / 3)
+    assert values["abs_rel"] == 0.0                  # depth: only the in-range pixel (2 m)
+
+
+def test_max_depth_scores_dpsnets_protocol():
+    from nassd.cli import build_parser
+    from nassd.evaluate import depth_protocol
+
+    parse = lambda *a: build_parser().parse_args(["evaluate", "--checkpoint", "c.pt", *a])
+    assert parse().max_depth is None and parse("--max-depth").max_depth == 10.0
+    assert parse("--max-depth", "4").max_depth == 4.0
+    assert depth_protocol(0.5, 64) == (0.5, 32.0)                  # the sweep range
+    assert depth_protocol(0.5, 64, 10.0) == (0.5, 10.0)            # DPSNet: mindepth..max depth
+    with pytest.raises(ValueError, match="--max-depth"):
+        depth_protocol(0.5, 64, 0.4)
+    gt = torch.tensor([[[1.0, 8.0, 20.0]]])
+    pred = torch.tensor([[[1.0, 4.0, 10.0]]])
+    sample = {"depth": gt}
+    dpsnet = score_sample(pred, None, sample, depth_protocol(0.5, 64, 10.0))["all"][0]
+    sweep = score_sample(pred, None, sample, depth_protocol(0.5, 64))["all"][0]
+    assert dpsnet["abs_rel"] == pytest.approx(0.25)          # (0 + 0.5) / 2: 20 m left out
+    assert sweep["abs_rel"] == pytest.approx(1 / 3)          # (0 + 0.5 + 0.5) / 3

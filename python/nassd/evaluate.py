@@ -1,10 +1,21 @@
 """``nassd evaluate``: the paper's depth, normal and disparity metrics of a model on data sets.
 
-Per image, the depth is scored where the ground truth lies in the model's sweep range
-``[mindepth, D * mindepth]`` (DPSNet's protocol), normals where the ground truth has a normal,
-and for rectified stereo (SceneFlow, KITTI) the disparity ``f b / z`` too. Where a sample has
-region labels, every metric is also computed on its planar and its textureless pixels.
-Results: a printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``.
+Which pixels each metric scores, per image:
+
+- depth (and normals): by default where the ground truth lies in the model's sweep range
+  ``[mindepth, D * mindepth]`` — the depths the planes can represent, the mask the losses
+  train on, not a benchmark's protocol. ``--max-depth M`` scores DPSNet's protocol instead
+  (its ``test.py``): ``mindepth <= z* <= M``, M = 10 m by default. Normals are scored where,
+  besides, the ground truth has a normal.
+- disparity ``f b / z`` (rectified stereo: SceneFlow, KITTI): every pixel with valid ground
+  truth, whatever its depth, as the SceneFlow papers and the KITTI devkit score.
+
+Data sets are predicted at their native resolution, padded to multiples of 4
+(:class:`~nassd.datasets.ResizedDataset`), so the scores are those of the original pixel grid
+(KITTI's benchmark protocol); ``--size`` resizes instead and scores the resized grid.
+Aggregation over images: :mod:`nassd.metrics`. Where a sample has region labels, every metric is
+also computed on its planar and its textureless pixels. Results: a printed table,
+``metrics.json`` (per data set and region) and ``per_image.csv``.
 """
 
 from __future__ import annotations
@@ -23,6 +34,7 @@ from tqdm import tqdm
 
 from .config import parse_size
 from .data import LABEL_PLANAR, LABEL_TEXTURELESS
+from .data.geometry import valid_depth
 from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
                       depth_metrics, disparity_metrics, normal_angles, normal_metrics)
 from .precision import autocast
@@ -58,18 +70,21 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
     Args:
         depth: (1, H, W) prediction. normal: (3, H, W) prediction or None.
         sample: the (un-batched) sample with ``depth`` and optionally ``normal``, ``labels``.
-        depth_range: (min, max) ground-truth depths scored.
-        stereo: also score disparity (S = 1 rectified pair; baseline from ``src_T_ref``).
+        depth_range: (min, max) ground-truth depths at which depth and normals are scored.
+        stereo: also score disparity (S = 1 rectified pair; baseline from ``src_T_ref``), at
+            every pixel with valid ground truth.
     """
     gt = sample["depth"].float()
-    valid = torch.isfinite(gt) & (gt >= depth_range[0]) & (gt <= depth_range[1])
-    groups = {"all": valid}
+    known = valid_depth(gt)
+    in_range = known & (gt >= depth_range[0]) & (gt <= depth_range[1])
+    regions = {"all": torch.ones_like(known)}
     if "labels" in sample:
         for name, bit in REGIONS.items():
-            groups[name] = valid & ((sample["labels"] & bit) > 0)
+            regions[name] = (sample["labels"] & bit) > 0
     out = {}
-    for group, mask in groups.items():
-        if not bool(mask.any()):
+    for group, region in regions.items():
+        mask, disparity_mask = in_range & region, known & region
+        if not bool(mask.any() or (stereo and disparity_mask.any())):
             continue
         values = depth_metrics(depth.float(), gt, mask)
         angles = None
@@ -79,7 +94,7 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
         if stereo:
             focal_baseline = float(sample["K"][0, 0]) * float(-sample["src_T_ref"][0, 0, 3])
             values.update(disparity_metrics(focal_baseline / depth.float().clamp_min(1e-6),
-                                            focal_baseline / gt.clamp_min(1e-6), mask))
+                                            focal_baseline / gt.clamp_min(1e-6), disparity_mask))
         out[group] = (values, angles)
     return out
 
@@ -203,7 +218,13 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--split", default="test", help="scene list / subset (default test)")
     parser.add_argument("--num-sources", type=int,
                         help="source views per sample (default: all other frames of a scene)")
-    parser.add_argument("--size", type=parse_size, help="resize inputs to HxW (multiples of 4)")
+    parser.add_argument("--size", type=parse_size,
+                        help="resize inputs to HxW (multiples of 4) and score the resized grid "
+                             "(default: native resolution, padded to multiples of 4)")
+    parser.add_argument("--max-depth", type=float, nargs="?", const=10.0, metavar="METRES",
+                        help="score depth with DPSNet's protocol, mindepth <= z* <= METRES "
+                             "(10 m if no value is given; default: the sweep range "
+                             "[mindepth, D * mindepth])")
     parser.add_argument("--max-samples", type=int, help="evaluate at most this many per data set")
     parser.add_argument("--batch-size", type=int, default=1,
                         help="images per forward pass (> 1 needs --size)")
@@ -215,6 +236,17 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_evaluate)
     return parser
+
+
+def depth_protocol(mindepth: float, num_planes: int,
+                   max_depth: Optional[float] = None) -> tuple[float, float]:
+    """The ground-truth depths scored: the sweep range ``[mindepth, D * mindepth]``, or with
+    ``max_depth`` DPSNet's ``[mindepth, max_depth]``."""
+    if max_depth is None:
+        return mindepth, mindepth * num_planes
+    if not max_depth > mindepth:
+        raise ValueError(f"--max-depth must exceed the model's mindepth {mindepth}, got {max_depth}")
+    return mindepth, max_depth
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -229,7 +261,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     model, config = model_from_checkpoint(ckpt, ops=args.ops, path=args.checkpoint)
     model.to(device)
     data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
-    depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
+    depth_range = depth_protocol(config.model.mindepth, config.model.num_planes, args.max_depth)
     summaries, rows = {}, {}
     for name, path in data:
         label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
@@ -242,6 +274,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     print(format_report(flatten(summaries)))
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(args.checkpoint), "step": int(ckpt["step"]),
-        "depth_range": list(depth_range)})
+        "depth_range": list(depth_range),
+        "depth_protocol": "sweep range" if args.max_depth is None else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")
     return 0

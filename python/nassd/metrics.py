@@ -18,11 +18,19 @@ and the percentage of pixels under 11.25, 22.5 and 30 degrees.
 
 Disparity (SceneFlow, KITTI 2015), with ``d = f b / z``: ``epe`` the mean absolute error in
 pixels, ``bad1_pct`` / ``bad3_pct`` the percentage of pixels off by more than 1 / 3 px, and
-``d1_pct`` KITTI's D1: outliers off by more than 3 px *and* more than 5% of the true disparity.
+``d1_pct`` KITTI's D1: outliers off by more than 3 px *and* more than 5% of the true disparity;
+``disparity_pixels`` the number of pixels scored.
 
-Aggregation over a data set follows each benchmark: depth and disparity numbers are the mean of
-the per-image values (DPSNet's protocol), normal numbers pool all pixels of all images (the
-surface-normal protocol), with the median taken from a histogram of 0.01-degree bins.
+Aggregation over a data set follows each benchmark:
+
+- depth: the mean of the per-image values (DPSNet's ``test.py``);
+- ``epe``, ``bad1_pct``, ``bad3_pct``: the mean of the per-image values (the SceneFlow
+  protocol of the stereo papers, one image per batch);
+- ``d1_pct``: pooled over the pixels of all images, as the KITTI 2015 devkit does — the
+  outliers of all images divided once by their valid pixels (:data:`POOLED_KEYS`);
+  ``disparity_pixels`` is summed;
+- normals: all pixels of all images pooled (the surface-normal protocol), with the median
+  taken from a histogram of 0.01-degree bins.
 """
 
 from __future__ import annotations
@@ -37,6 +45,10 @@ DEPTH_KEYS = ("abs_rel", "abs_diff", "abs_inv", "sq_rel", "rmse", "rmse_log", "s
 NORMAL_KEYS = ("normal_mean", "normal_median", "normal_pct_11_25", "normal_pct_22_5",
                "normal_pct_30")
 DISPARITY_KEYS = ("epe", "bad1_pct", "bad3_pct", "d1_pct")
+# Keys pooled over pixels: each image's value weighted by its count under the named key.
+POOLED_KEYS = {"d1_pct": "disparity_pixels"}
+# Counts summed over the images.
+SUMMED_KEYS = ("disparity_pixels",)
 NORMAL_THRESHOLDS = (11.25, 22.5, 30.0)
 
 # Predictions are clamped to this before logs and inverses, so a zero depth gives a large but
@@ -104,7 +116,8 @@ def normal_metrics(angles: torch.Tensor) -> dict[str, float]:
 
 
 def disparity_metrics(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> dict[str, float]:
-    """EPE, >1 px and >3 px error rates and KITTI D1 of one disparity map over ``mask``."""
+    """EPE, >1 px and >3 px error rates, KITTI D1 and the pixel count of one disparity map
+    over ``mask``."""
     _check_same_shape(pred=pred, gt=gt, mask=mask)
     d, t = pred[mask].double(), gt[mask].double()
     if t.numel() == 0:
@@ -115,6 +128,7 @@ def disparity_metrics(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) 
         "bad1_pct": 100.0 * float((error > 1).double().mean()),
         "bad3_pct": 100.0 * float((error > 3).double().mean()),
         "d1_pct": 100.0 * float(((error > 3) & (error > 0.05 * t.abs())).double().mean()),
+        "disparity_pixels": t.numel(),
     }
 
 
@@ -157,31 +171,36 @@ class AngleHistogram:
 class MetricAggregator:
     """Collects per-image metric dicts by group ("all", "planar", ...) and summarises them.
 
-    Depth and disparity keys are averaged over the images that had a value; normal keys come from
-    the pooled :class:`AngleHistogram` of the group.
+    Depth and disparity keys are averaged over the images that had a value, except the
+    :data:`POOLED_KEYS` (weighted by their pixel counts) and the :data:`SUMMED_KEYS`; normal
+    keys come from the pooled :class:`AngleHistogram` of the group.
     """
 
     def __init__(self):
         self.sums: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
-        self.counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self.weights: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+        self.images: dict[str, int] = defaultdict(int)
         self.angles: dict[str, AngleHistogram] = defaultdict(AngleHistogram)
 
     def add(self, group: str, values: dict[str, float], angles: torch.Tensor | None = None) -> None:
+        self.images[group] += 1
         for key, value in values.items():
             if key in NORMAL_KEYS or not math.isfinite(value):
                 continue
-            self.sums[group][key] += value
-            self.counts[group][key] += 1
+            weight = float(values[POOLED_KEYS[key]]) if key in POOLED_KEYS else 1.0
+            self.sums[group][key] += value * weight
+            self.weights[group][key] += weight
         if angles is not None:
             self.angles[group].add(angles)
 
     def summary(self) -> dict[str, dict[str, float]]:
         """``{group: {key: value, "images": n}}`` in insertion order of the groups."""
         out = {}
-        for group in dict.fromkeys([*self.sums, *self.angles]):
-            values = {key: self.sums[group][key] / n for key, n in self.counts[group].items()}
+        for group in self.images:
+            values = {key: total if key in SUMMED_KEYS else total / self.weights[group][key]
+                      for key, total in self.sums[group].items() if self.weights[group][key] > 0}
             values.update(self.angles[group].summary() if group in self.angles else {})
-            values["images"] = max(self.counts[group].values(), default=0)
+            values["images"] = self.images[group]
             out[group] = values
         return out
 
