@@ -333,3 +333,35 @@ class TestDepthNormalConsistency:
             torch.ops.nassd._depth_normal_consistency_backward(
                 torch.ones(2, 2, 5, 5, device=device), depth, normal, K, None, 1.0, 1.0, 1e-3,
                 "none")
+
+
+@pytest.mark.parametrize("op", [nassd_ext.depth_normal_consistency,
+                                reference.depth_normal_consistency], ids=["kernel", "reference"])
+def test_edge_on_test_uses_the_unit_ray(device, op, fresh_seed):
+    # A pixel is left out when |n.r^| < eps |n|, r^ = r / |r|. Off-centre pixels of a wide camera
+    # have |r| up to ~1.6, so normals with eps / |r| <= |n.r^| < eps pass the test written
+    # with r instead of r^: put normals in that band, below it and above it.
+    gen = torch.Generator().manual_seed(fresh_seed)
+    B, H, W, eps = 2, 11, 17, 0.1
+    K = torch.tensor([[8.0, 0, 8.3], [0, 8.0, 4.7], [0, 0, 1]], dtype=torch.float64).repeat(B, 1, 1)
+    r = rays(K, H, W)
+    r_len = r.norm(dim=1, keepdim=True)
+    rhat = r / r_len
+    side = torch.nn.functional.normalize(torch.cross(rhat, torch.randn(B, 3, H, W, generator=gen,
+                                                                       dtype=torch.float64), dim=1), dim=1)
+    band = (r_len > 1.2) & (torch.rand(B, 1, H, W, generator=gen) < 0.5)
+    below = ~band & (torch.rand(B, 1, H, W, generator=gen) < 0.3)
+    # |n.r^| / |n|: mid-band (between eps / |r| and eps), half of eps / |r|, or 2 eps
+    facing = torch.where(band, eps * (1 + 1 / r_len) / 2,
+                         torch.where(below, eps / (2 * r_len), torch.full_like(r_len, 2 * eps)))
+    length = 0.5 + torch.rand(B, 1, H, W, generator=gen, dtype=torch.float64)
+    normal = length * (-facing * rhat + torch.sqrt(1 - facing ** 2) * side)
+    depth = 1 + 4 * torch.rand(B, 1, H, W, generator=gen, dtype=torch.float64)
+    loss = op(depth.to(device), normal.to(device), K.float().to(device), eps=eps,
+              reduction="none").cpu()
+    interior = torch.zeros(B, 1, H, W, dtype=torch.bool)
+    interior[..., 1:-1, 1:-1] = True
+    scored = (loss != 0).any(1, keepdim=True)
+    assert band[interior].sum() > 10
+    assert not scored[band | below].any(), "edge-on pixels (|n.r^| < eps |n|) must be left out"
+    assert scored[interior & ~band & ~below].all()

@@ -113,3 +113,25 @@ class TestNormalizedSliceSum:
         with pytest.raises(RuntimeError, match="grad must be"):
             torch.ops.nassd._normalized_slice_sum_backward(torch.zeros(1, 3, 4, 4, device=device),
                                                            x, 1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_forward_below_eps_divides_by_eps(device, dtype, fresh_seed):
+    # 0 < |s| < eps: the result is s / eps, a short vector, not s itself nor a unit vector.
+    eps = 1e-3
+    x = make_x((2, 4, 3, 5, 7), torch.float64, "cpu", fresh_seed)
+    s = x.sum(1, keepdim=True)
+    scale = torch.ones(2, 1, 1, 5, 7, dtype=torch.float64)
+    lengths = s.norm(dim=2, keepdim=True)[..., ::2, :]
+    scale[..., ::2, :] = eps * torch.linspace(0.05, 0.8, 7, dtype=torch.float64) / lengths
+    x = (x * scale).to(dtype=dtype, device=device)
+    expected_sum = x.double().sum(1)
+    expected = expected_sum / expected_sum.norm(dim=1, keepdim=True).clamp(min=eps)
+    below = expected_sum.norm(dim=1) < eps
+    assert below[:, ::2].all() and not below[:, 1::2].any()
+    for op in (nassd_ext.normalized_slice_sum, reference.normalized_slice_sum):
+        y = op(x, eps=eps)
+        torch.testing.assert_close(y.double(), expected.to(y.device), **TOL[dtype])
+        lengths = y.double().norm(dim=1)
+        torch.testing.assert_close(lengths[below], (expected_sum.norm(dim=1) / eps)[below].to(y.device),
+                                   **TOL[dtype])
