@@ -126,3 +126,21 @@ def test_bad_arguments():
         NASLoss(consistency="yes")
     with pytest.raises(ValueError, match="needs K"):
         NASLoss(consistency=True, ops="reference")(out, depth_gt, normal_gt)
+
+
+def test_stage2_consistency_is_masked_to_the_valid_depth_range():
+    # Ground truth outside [mindepth, D * mindepth] or unknown: L_c must skip those pixels too.
+    out, depth_gt, normal_gt, K = _sample(seed=3)
+    depth_gt[0, 0, :4] = 0.0
+    depth_gt[1, 0, :, :5] = 9.0                        # beyond D * mindepth = 8
+    depth_gt[1, 0, 6, 6:] = float("nan")
+    out.refined_depth = (out.depth.detach() + 0.1).requires_grad_()
+    out.refined_normal = out.normal.detach().clone().requires_grad_()
+    terms = NASLoss(0.5, 16, lambda_z=0.0, lambda_n=0.0, ops="reference")(out, depth_gt,
+                                                                          normal_gt, K)
+    mask = torch.isfinite(depth_gt) & (depth_gt >= 0.5) & (depth_gt <= 8.0)
+    expected = nassd_ext.reference.depth_normal_consistency(
+        out.refined_depth, out.refined_normal, K, mask=mask.float())
+    unmasked = nassd_ext.reference.depth_normal_consistency(out.refined_depth, out.refined_normal, K)
+    assert not torch.isclose(expected, unmasked, rtol=1e-3)
+    torch.testing.assert_close(terms["consistency"], expected)
