@@ -1,12 +1,13 @@
 """Plane-sweep hypotheses, per-view cost volumes and DPSNet's 3D cost aggregation."""
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import torch
 import torch.nn as nn
 
 from .backend import checkpointed, resolve_ops
+from .split_conv import sweep_conv3d
 
 
 def plane_depths(num_planes: int, mindepth: float, batch: int = 1, dtype=torch.float32,
@@ -49,15 +50,24 @@ class CostAggregation(nn.Module):
     depths)``, so that under checkpointing the volume (the largest tensor of the model) lives
     only inside the first segment and is recomputed in backward instead of stored.
 
+    ``efficient`` computes the same function with fewer volumes: in concat mode the first
+    convolution reads the reference features as 2D maps and only the warped source half as a
+    volume (:func:`~nassd.models.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
+    under checkpointing dres1..dres4 form one segment around their per-block segments, so only
+    dres0's and dres4's outputs are kept between forward and backward; and the features for NNet
+    are returned as the pair (dres0 output, dres4 output) instead of their concatenation.
+
     Returns:
         cost (B,1,D,h,w) and features (B,2*channels,D,h,w) = [dres0 output; dres4 output], the
-        aggregated volume the authors hand to NNet.
+        aggregated volume the authors hand to NNet (``efficient``: the two halves as a tuple).
     """
 
     def __init__(self, in_channels: int, channels: int = 32, cost_mode: str = "concat",
-                 groups: int = 1, ops: str = "fused", checkpoint: bool = False):
+                 groups: int = 1, ops: str = "fused", checkpoint: bool = False,
+                 efficient: bool = False):
         super().__init__()
         resolve_ops(ops)
+        self.efficient = efficient
         if cost_mode not in ("concat", "correlation"):
             raise ValueError(f"cost_mode must be 'concat' or 'correlation', got {cost_mode!r}")
         self.cost_mode, self.groups, self.ops, self.checkpoint = cost_mode, groups, ops, checkpoint
@@ -69,21 +79,34 @@ class CostAggregation(nn.Module):
         self.out_channels = 2 * channels
 
     def _first(self, ref, src, K, src_T_ref, depths):
-        volume = resolve_ops(self.ops).plane_sweep_volume(
-            ref, src, K, K, src_T_ref, depths, mode=self.cost_mode, groups=self.groups)
-        return self.dres0(volume)
+        impl = resolve_ops(self.ops)
+        if not (self.efficient and self.cost_mode == "concat"):
+            volume = impl.plane_sweep_volume(ref, src, K, K, src_T_ref, depths,
+                                             mode=self.cost_mode, groups=self.groups)
+            return self.dres0(volume)
+        warped = impl.plane_sweep_volume(ref, src, K, K, src_T_ref, depths, mode="warp")
+        conv, bn = self.dres0[0]
+        x = bn(sweep_conv3d(conv.weight, ref.to(warped.dtype), warped))
+        for layer in list(self.dres0)[1:]:
+            x = layer(x)
+        return x
+
+    def _residuals(self, x: torch.Tensor) -> torch.Tensor:
+        for block in self.dres:
+            x = checkpointed(self.checkpoint, block, lambda t, b=block: b(t) + t, x)
+        return x
 
     def forward(self, ref_feat: torch.Tensor, src_feat: torch.Tensor, K: torch.Tensor,
                 src_T_ref: torch.Tensor, depths: torch.Tensor
-                ) -> Tuple[torch.Tensor, torch.Tensor]:
+                ) -> Tuple[torch.Tensor, Union[torch.Tensor, Tuple[torch.Tensor, torch.Tensor]]]:
         """ref_feat, src_feat (B,C,h,w); K (B,3,3) at the features' resolution; depths (B,D)."""
         ck = self.checkpoint
         x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref, depths)
-        x = x0
-        for block in self.dres:
-            x = checkpointed(ck, block, lambda t, b=block: b(t) + t, x)
+        # The outer segment keeps x0 only; its recomputation in backward rebuilds the inputs of
+        # the per-block segments, one block's activations at a time.
+        x = checkpointed(ck and self.efficient, self.dres, self._residuals, x0)
         cost = checkpointed(ck, self.classify, self.classify, x)
-        return cost, torch.cat([x0, x], 1)
+        return cost, ((x0, x) if self.efficient else torch.cat([x0, x], 1))
 
 
 def voxel_coordinates(depths: torch.Tensor, K: torch.Tensor, height: int, width: int,
@@ -105,6 +128,20 @@ def voxel_coordinates(depths: torch.Tensor, K: torch.Tensor, height: int, width:
     Returns:
         (B,3,D,height,width).
     """
+    rx, ry, w = voxel_coordinate_factors(depths, K, height, width, dtype)
+    shape = (depths.shape[0], depths.shape[1], height, width)
+    return torch.stack([rx.unsqueeze(1).expand(shape), ry.unsqueeze(1).expand(shape),
+                        w.view(*shape[:2], 1, 1).expand(shape)], 1)
+
+
+def voxel_coordinate_factors(depths: torch.Tensor, K: torch.Tensor, height: int, width: int,
+                             dtype: Optional[torch.dtype] = None
+                             ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The three channels of :func:`voxel_coordinates` before broadcasting to the volume.
+
+    Returns ``r_x`` (B,height,width) (a function of u), ``r_y`` (B,height,width) (of v) and
+    ``w / w_max`` (B,D) (of the plane).
+    """
     dtype = dtype or K.dtype
     B, D = depths.shape
     K = K.to(dtype)
@@ -114,7 +151,4 @@ def voxel_coordinates(depths: torch.Tensor, K: torch.Tensor, height: int, width:
     rx = ((u - cx.view(B, 1, 1)) / fx.view(B, 1, 1)).expand(B, height, width)
     ry = ((v - cy.view(B, 1, 1)) / fy.view(B, 1, 1)).expand(B, height, width)
     w = 1.0 / depths.to(dtype)
-    w = w / w.amax(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
-    shape = (B, D, height, width)
-    return torch.stack([rx.unsqueeze(1).expand(shape), ry.unsqueeze(1).expand(shape),
-                        w.view(B, D, 1, 1).expand(shape)], 1)
+    return rx, ry, w / w.amax(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)

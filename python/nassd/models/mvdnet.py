@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn as nn
@@ -17,6 +17,8 @@ from .regression import soft_argmin_depth
 
 # Features are at 1/4 of the image (two stride-2 convs).
 FEATURE_STRIDE = 4
+# An aggregated volume: one tensor, or its channel parts (the efficient formulation).
+Volume = Union[torch.Tensor, Tuple[torch.Tensor, ...]]
 
 
 @dataclass
@@ -51,6 +53,15 @@ class MVDNetOutput:
         return self.refined_normal if self.refined_normal is not None else self.normal
 
 
+def _add(a: Volume, b: Volume) -> Volume:
+    """Sum of two volumes, each a tensor or a tuple of channel parts."""
+    return a + b if isinstance(a, torch.Tensor) else tuple(x + y for x, y in zip(a, b))
+
+
+def _divide(a: Volume, n: int) -> Volume:
+    return a / n if isinstance(a, torch.Tensor) else tuple(x / n for x in a)
+
+
 class MVDNet(nn.Module):
     """Multi-view depth and normal network of NAS (DPSNet + NNet).
 
@@ -78,6 +89,12 @@ class MVDNet(nn.Module):
             volume is rebuilt inside the first one), the slice networks and the
             full-resolution softmax.
         with_nnet: build the normal branch.
+        efficient: the memory-efficient formulation of the same function (see
+            :class:`~nassd.models.cost_volume.CostAggregation` and
+            :class:`~nassd.models.nnet.NormalHead`): the concat volume, NNet's input
+            concatenation and its coordinate volume never exist, and under checkpointing the
+            residual 3D blocks keep one volume between forward and backward. Same parameters
+            and outputs; a switch like ``ops`` and ``checkpoint``.
 
     Inputs must have H and W divisible by 4 (checked).
     """
@@ -90,7 +107,7 @@ class MVDNet(nn.Module):
                  nnet_channels: int = 32, nnet_widths: Sequence[int] = (96, 96, 96, 64, 64, 32),
                  nnet_dilations: Sequence[int] = PAPER_DILATIONS, cost_mode: str = "concat",
                  groups: int = 8, ops: str = "fused", checkpoint: bool = False,
-                 with_nnet: bool = True):
+                 with_nnet: bool = True, efficient: bool = False):
         super().__init__()
         resolve_ops(ops)
         if num_planes < (8 if with_nnet else 2):
@@ -109,7 +126,7 @@ class MVDNet(nn.Module):
         self.context = ContextAggregation(feature_channels, context_widths, context_dilations)
         self.nnet = (NormalHead(self.aggregation.out_channels, nnet_channels, nnet_widths,
                                 nnet_dilations) if with_nnet else None)
-        self.configure(ops=ops, checkpoint=checkpoint)
+        self.configure(ops=ops, checkpoint=checkpoint, efficient=efficient)
         self.init_weights()
 
     @property
@@ -117,8 +134,10 @@ class MVDNet(nn.Module):
         """Depth of the farthest finite plane, ``mindepth * num_planes``."""
         return self.mindepth * self.num_planes
 
-    def configure(self, ops: Optional[str] = None, checkpoint: Optional[bool] = None) -> "MVDNet":
-        """Switch the ops implementation and/or checkpointing of every part; returns self."""
+    def configure(self, ops: Optional[str] = None, checkpoint: Optional[bool] = None,
+                  efficient: Optional[bool] = None) -> "MVDNet":
+        """Switch the ops implementation, checkpointing and/or the efficient formulation of
+        every part; returns self."""
         if ops is not None and ops not in OPS:
             resolve_ops(ops)  # raises the error naming the choices
         for m in self.modules():
@@ -126,6 +145,8 @@ class MVDNet(nn.Module):
                 m.ops = ops
             if checkpoint is not None and hasattr(m, "checkpoint"):
                 m.checkpoint = bool(checkpoint)
+            if efficient is not None and hasattr(m, "efficient"):
+                m.efficient = bool(efficient)
         return self
 
     def init_weights(self) -> None:
@@ -169,10 +190,10 @@ class MVDNet(nn.Module):
             # features for NNet are averaged too (the authors summed them).
             cost = cost_j if cost is None else cost + cost_j
             if self.nnet is not None:
-                volume = volume_j if volume is None else volume + volume_j
+                volume = volume_j if volume is None else _add(volume, volume_j)
         if S > 1:
             cost = cost / S
-            volume = volume / S if volume is not None else None
+            volume = _divide(volume, S) if volume is not None else None
         # The full-resolution (B,D,H,W) softmax is recomputed in backward under checkpointing.
         regress = lambda c: soft_argmin_depth(c, depths, FEATURE_STRIDE)  # noqa: E731
         depth_init, _ = checkpointed(self.checkpoint, None, regress, cost)

@@ -48,9 +48,11 @@ class NASModel(nn.Module):
     def stage(self) -> int:
         return 1 if self.consistency is None else 2
 
-    def configure(self, ops: Optional[str] = None, checkpoint: Optional[bool] = None) -> "NASModel":
-        """Switch ops / checkpointing of MVDNet (see :meth:`MVDNet.configure`); returns self."""
-        self.mvdnet.configure(ops=ops, checkpoint=checkpoint)
+    def configure(self, ops: Optional[str] = None, checkpoint: Optional[bool] = None,
+                  efficient: Optional[bool] = None) -> "NASModel":
+        """Switch ops / checkpointing / the efficient formulation of MVDNet (see
+        :meth:`MVDNet.configure`); returns self."""
+        self.mvdnet.configure(ops=ops, checkpoint=checkpoint, efficient=efficient)
         return self
 
     def train(self, mode: bool = True) -> "NASModel":

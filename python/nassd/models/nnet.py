@@ -1,14 +1,15 @@
 """NNet: surface normals from a plane-sweep cost volume (paper §3.2), as a reusable head."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Sequence, Union
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from .backend import SliceNet, checkpointed, resolve_ops
-from .cost_volume import convbn_3d, voxel_coordinates
+from .cost_volume import convbn_3d, voxel_coordinate_factors, voxel_coordinates
+from .split_conv import coordinate_conv3d, split_conv3d
 from .regression import upsample_to_image
 
 PAPER_DILATIONS = (1, 2, 4, 6, 8, 1, 1)
@@ -33,6 +34,10 @@ class NormalHead(nn.Module):
         dilations: 7 dilations, ``PAPER_DILATIONS`` (default) or ``AUTHORS_DILATIONS``.
         ops: ``"fused"`` or ``"reference"``.
         checkpoint: recompute the 3D layers in backward.
+        efficient: the same function without the input concatenation: the first convolution
+            is split by input channels (:func:`~nassd.models.split_conv.split_conv3d`) over the
+            volume's parts, and the coordinate channels contribute through
+            :func:`~nassd.models.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor.
 
     Example:
         >>> head = NormalHead(in_channels=8, ops="reference")
@@ -42,10 +47,11 @@ class NormalHead(nn.Module):
     def __init__(self, in_channels: int, channels: int = 32,
                  widths: Sequence[int] = (96, 96, 96, 64, 64, 32),
                  dilations: Sequence[int] = PAPER_DILATIONS, ops: str = "fused",
-                 checkpoint: bool = False):
+                 checkpoint: bool = False, efficient: bool = False):
         super().__init__()
         resolve_ops(ops)
         self.in_channels, self.ops, self.checkpoint = in_channels, ops, checkpoint
+        self.efficient = efficient
         self.wc0 = nn.Sequential(convbn_3d(in_channels + 3, channels), nn.ReLU(inplace=True),
                                  convbn_3d(channels, channels), nn.ReLU(inplace=True))
         self.pools = nn.ModuleList(
@@ -53,12 +59,13 @@ class NormalHead(nn.Module):
                           nn.ReLU(inplace=True)) for _ in range(3))
         self.slices = SliceNet(channels, tuple(widths) + (3,), dilations)
 
-    def forward(self, volume: torch.Tensor, depths: torch.Tensor, K: torch.Tensor,
-                out_factor: int = 1) -> torch.Tensor:
+    def forward(self, volume: Union[torch.Tensor, Sequence[torch.Tensor]], depths: torch.Tensor,
+                K: torch.Tensor, out_factor: int = 1) -> torch.Tensor:
         """Normal map of a cost volume.
 
         Args:
-            volume: (B,C,D,h,w) cost-volume features, C = ``in_channels``.
+            volume: (B,C,D,h,w) cost-volume features, C = ``in_channels``, or a sequence of
+                (B,C_i,D,h,w) parts whose concatenation along channels is the volume.
             depths: (B,D) depths of its planes (``inf`` allowed).
             K: (B,3,3) intrinsics at the volume's (h, w).
             out_factor: integer upsampling factor of the result (4 for an MVDNet volume).
@@ -66,39 +73,53 @@ class NormalHead(nn.Module):
             (B,3,out_factor*h,out_factor*w) unit normals in reference-camera coordinates (float32,
             float64 for float64 input).
         """
-        self._check(volume, depths, K)
-        B, _, D, h, w = volume.shape
+        parts = [volume] if isinstance(volume, torch.Tensor) else list(volume)
+        self._check(parts, depths, K)
+        B, _, D, h, w = parts[0].shape
         coord_dtype = torch.float64 if K.dtype == torch.float64 else torch.float32
 
-        def first(v):
+        def first(*vs):
             # Inside the checkpointed segment, so the (C+3)-channel copy is never stored.
             coords = voxel_coordinates(depths, K, h, w, dtype=coord_dtype)
-            return self.wc0(torch.cat([coords.to(v.dtype), v], 1))
+            return self.wc0(torch.cat([coords.to(vs[0].dtype)] + list(vs), 1))
+
+        def first_split(*vs):
+            conv, bn = self.wc0[0]
+            x = split_conv3d(conv.weight[:, 3:], vs)
+            x = coordinate_conv3d(x, conv.weight[:, :3],
+                                  *voxel_coordinate_factors(depths, K, h, w, dtype=coord_dtype))
+            x = bn(x)
+            for layer in list(self.wc0)[1:]:
+                x = layer(x)
+            return x
 
         ck = self.checkpoint
-        x = checkpointed(ck, self.wc0, first, volume)
+        x = checkpointed(ck, self.wc0, first_split if self.efficient else first, *parts)
         for pool in self.pools:
             x = checkpointed(ck, pool, pool, x)
         normal = self.slices(x, reduce="normalized_sum", ops=self.ops, checkpoint=ck)
-        out_dtype = torch.float64 if volume.dtype == torch.float64 else torch.float32
+        out_dtype = torch.float64 if parts[0].dtype == torch.float64 else torch.float32
         normal = normal.to(out_dtype)
         if out_factor != 1:
             normal = F.normalize(upsample_to_image(normal, out_factor), dim=1, eps=1e-12)
         return normal
 
-    def _check(self, volume, depths, K) -> None:
-        if not isinstance(volume, torch.Tensor):
-            raise TypeError(f"volume must be a torch.Tensor, got {type(volume).__name__}")
-        if volume.dim() != 5:
-            raise ValueError(f"volume must be (B,C,D,H,W), got shape {tuple(volume.shape)}")
-        B, C, D = volume.shape[:3]
+    def _check(self, parts, depths, K) -> None:
+        for i, p in enumerate(parts):
+            if not isinstance(p, torch.Tensor):
+                raise TypeError(f"volume must be a torch.Tensor or a sequence of them, got "
+                                f"{type(p).__name__} (part {i})")
+            if p.dim() != 5 or p.shape[:1] + p.shape[2:] != parts[0].shape[:1] + parts[0].shape[2:]:
+                raise ValueError(f"volume must be (B,C,D,H,W) (parts differing in C only), got "
+                                 f"shapes {[tuple(q.shape) for q in parts]}")
+        B, _, D = parts[0].shape[:3]
+        C = sum(p.shape[1] for p in parts)
         if C != self.in_channels:
             raise ValueError(f"volume must have {self.in_channels} channels, got shape "
-                             f"{tuple(volume.shape)}")
+                             f"{tuple(parts[0].shape[:1]) + (C,) + tuple(parts[0].shape[2:])}")
         if D < 8:
             raise ValueError(f"volume needs at least 8 planes (three depth halvings), got D={D}")
         if depths.shape != (B, D):
             raise ValueError(f"depths must be (B,D) = {(B, D)}, got shape {tuple(depths.shape)}")
         if K.shape != (B, 3, 3):
             raise ValueError(f"K must be (B,3,3) = {(B, 3, 3)}, got shape {tuple(K.shape)}")
-
