@@ -42,10 +42,10 @@ import torch
 from nassd.losses import NASLoss
 from nassd.models import MVDNet
 
-SETTINGS = {  # name: (ops, checkpoint)
-    "authors": ("reference", False),
-    "efficient": ("fused", True),
-    "torch_best": ("reference", True),
+SETTINGS = {  # name: (ops, checkpoint, efficient formulation)
+    "authors": ("reference", False, False),
+    "efficient": ("fused", True, True),
+    "torch_best": ("reference", True, False),
 }
 DEFAULT_COMBOS = ("authors:fp32", "authors:bf16", "efficient:fp32", "efficient:bf16",
                   "torch_best:bf16")
@@ -134,18 +134,19 @@ def _free(device: torch.device) -> Optional[float]:
 def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
             device: torch.device, inference: bool = False) -> Dict:
     """One row: median step (or inference) time and peak memory, or the failure's status."""
-    ops, checkpoint = SETTINGS[setting]
+    ops, checkpoint, efficient = SETTINGS[setting]
     width, height, batch = size
     row = dict(setting=("infer-" if inference else "") + setting, size=f"{width}x{height}",
                batch=batch, dtype=dtype_name, step_ms=None, peak_mb=None, status="ok",
-               ops=ops, checkpoint=checkpoint and not inference, views=args.views,
+               ops=ops, checkpoint=checkpoint and not inference, efficient=efficient,
+               views=args.views,
                planes=args.planes)
     state = {}
     try:
         torch.manual_seed(0)
         widths = TINY if args.tiny else {}
         model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
-                       **widths).to(device)
+                       efficient=efficient, **widths).to(device)
         loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
         optim = torch.optim.Adam(model.parameters(), lr=2e-4)
         state.update(model=model, optim=optim)

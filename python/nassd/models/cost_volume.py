@@ -96,6 +96,21 @@ class CostAggregation(nn.Module):
             x = checkpointed(self.checkpoint, block, lambda t, b=block: b(t) + t, x)
         return x
 
+    def _through(self, i: int, x0: torch.Tensor) -> torch.Tensor:
+        """x_i = dres_i(x_{i-1}) + x_{i-1} from x0, as a segment holding x0 alone.
+
+        Each segment nests the one before, so backward keeps x0, one block's input and that
+        block's activations at a time (block i is recomputed 5 - i times).
+        """
+        if i == 0:
+            return x0
+
+        def body(t):
+            y = self._through(i - 1, t)
+            return self.dres[i - 1](y) + y
+
+        return checkpointed(self.checkpoint, self.dres[:i], body, x0)
+
     def forward(self, ref_feat: torch.Tensor, src_feat: torch.Tensor, K: torch.Tensor,
                 src_T_ref: torch.Tensor, depths: torch.Tensor
                 ) -> Tuple[torch.Tensor, Union[torch.Tensor, Tuple[torch.Tensor, torch.Tensor]]]:
@@ -104,7 +119,7 @@ class CostAggregation(nn.Module):
         x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref, depths)
         # The outer segment keeps x0 only; its recomputation in backward rebuilds the inputs of
         # the per-block segments, one block's activations at a time.
-        x = checkpointed(ck and self.efficient, self.dres, self._residuals, x0)
+        x = self._through(len(self.dres), x0) if ck and self.efficient else self._residuals(x0)
         cost = checkpointed(ck, self.classify, self.classify, x)
         return cost, ((x0, x) if self.efficient else torch.cat([x0, x], 1))
 

@@ -199,8 +199,10 @@ class MVDNet(nn.Module):
         depth_init, _ = checkpointed(self.checkpoint, None, regress, cost)
         cost = self.context(cost, ref_feat)
         depth, probability = checkpointed(self.checkpoint, None, regress, cost)
+        if not return_probability:
+            probability = None  # a (B,D,H,W) tensor: not kept while NNet runs
         normal = None
         if self.nnet is not None:
             normal = self.nnet(volume, depths, K4, out_factor=FEATURE_STRIDE)
         return MVDNetOutput(depth_init=depth_init, depth=depth, normal=normal,
-                            probability=probability if return_probability else None)
+                            probability=probability)

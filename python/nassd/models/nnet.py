@@ -37,7 +37,8 @@ class NormalHead(nn.Module):
         efficient: the same function without the input concatenation: the first convolution
             is split by input channels (:func:`~nassd.models.split_conv.split_conv3d`) over the
             volume's parts, and the coordinate channels contribute through
-            :func:`~nassd.models.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor.
+            :func:`~nassd.models.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor;
+            under checkpointing the 3D layers form one segment around their own.
 
     Example:
         >>> head = NormalHead(in_channels=8, ops="reference")
@@ -94,9 +95,16 @@ class NormalHead(nn.Module):
             return x
 
         ck = self.checkpoint
-        x = checkpointed(ck, self.wc0, first_split if self.efficient else first, *parts)
-        for pool in self.pools:
-            x = checkpointed(ck, pool, pool, x)
+
+        def to_slices(*vs):
+            x = checkpointed(ck, self.wc0, first_split if self.efficient else first, *vs)
+            for pool in self.pools:
+                x = checkpointed(ck, pool, pool, x)
+            return x
+
+        # Efficient: one outer segment, so only the D/8 slices are kept between forward and
+        # backward; its recomputation rebuilds the inner segments' inputs.
+        x = checkpointed(ck and self.efficient, self, to_slices, *parts)
         normal = self.slices(x, reduce="normalized_sum", ops=self.ops, checkpoint=ck)
         out_dtype = torch.float64 if parts[0].dtype == torch.float64 else torch.float32
         normal = normal.to(out_dtype)

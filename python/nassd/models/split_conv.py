@@ -81,7 +81,8 @@ def coordinate_conv3d(out: torch.Tensor, weight: torch.Tensor, rx: torch.Tensor,
     ones = torch.ones(1, 1, *rx.shape[-2:], dtype=dtype, device=out.device)
     inside = _depth_taps(weight[:, 2:3], ones)[0]               # (3,Cout,h,w): M_kd
     shifted = F.pad(w.to(dtype), (1, 1)).unfold(1, 3, 1)        # (B,D,3): w(d + kd - 1)
-    out += torch.einsum("bdk,kovu->bodvu", shifted, inside)
+    for k in range(3):  # broadcast products added in place: no volume-sized temporary
+        out.addcmul_(shifted[:, None, :, k, None, None], inside[k][None, :, None])
     return out
 
 

@@ -1,0 +1,253 @@
+"""Where the memory of one NAS training step goes: bytes kept for backward per model part, and peaks.
+
+For each setting of ``bench_train.py`` (authors, efficient, torch_best) and dtype, one step
+(forward, the NAS losses, backward) of MVDNet is run and three things are counted per part of
+the model (features, aggregation, context, nnet, the soft-argmin and loss in ``mvdnet``):
+
+- ``saved``: bytes autograd keeps for backward (``torch.autograd.graph.saved_tensors_hooks``;
+  each storage once, parameters left out). Under checkpointing a segment's inner tensors are not
+  saved, its inputs are;
+- ``held``: bytes of the tensors a part allocated that are still alive when the forward ends
+  (saved tensors, checkpoint inputs and outputs alike): what the backward starts with;
+- the peak of live tensor bytes over the step (a ``TorchDispatchMode`` following every storage
+  the step allocates, through weak references), in forward and in backward, with the part
+  running at each peak.
+
+Parameters, their gradients' first allocation aside, and the inputs are not counted (they are
+allocated before the step). On the CPU the step runs on fake tensors (``FakeTensorMode``: shapes
+and dtypes, no data, no arithmetic), so any resolution is probed in seconds; bf16 is CPU
+autocast. On CUDA it runs for real and ``torch.cuda.max_memory_allocated`` is printed too
+(allocator overhead and cuDNN workspaces included).
+
+    # CPU, the settings at 640x480 and 1920x1080, B=1, bf16:
+    PYTHONPATH=.:python python bench/probe_memory.py --sizes 640x480:1 1920x1080:1 \\
+        --combos efficient:bf16 torch_best:bf16
+    # GPU, measured:
+    PYTHONPATH=.:python python bench/probe_memory.py --device cuda --sizes 1920x1080:1
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+from collections import defaultdict
+from typing import Dict, List
+
+import torch
+from torch.multiprocessing.reductions import StorageWeakRef
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
+                         parse_size)
+from nassd.losses import NASLoss  # noqa: E402
+from nassd.models import MVDNet  # noqa: E402
+
+PARTS = ("features", "aggregation", "context", "nnet")
+MB = 2.0 ** 20
+
+
+class PartTracker:
+    """The name of the model part running now, from forward hooks on every module of each part.
+
+    Every module is hooked, not only the part's top: a checkpoint's recomputation in backward
+    calls the inner modules alone. Outside any part the name is ``mvdnet`` in the forward
+    (soft-argmin, loss) and ``backward`` in the backward (gradients of autograd's own).
+    """
+
+    def __init__(self, model: MVDNet):
+        self.stack = ["mvdnet"]
+        self.handles = []
+        for qualified, module in model.named_modules():
+            name = qualified.split(".")[0]
+            if name in PARTS:
+                self.handles.append(module.register_forward_pre_hook(self._enter(name)))
+                self.handles.append(module.register_forward_hook(self._leave, always_call=True))
+
+    def _enter(self, name: str):
+        def hook(module, args) -> None:
+            self.stack.append(name)
+        return hook
+
+    def _leave(self, module, args, output) -> None:
+        self.stack.pop()
+
+    @property
+    def now(self) -> str:
+        return self.stack[-1]
+
+    def remove(self) -> None:
+        for h in self.handles:
+            h.remove()
+
+
+class LiveTensors(TorchDispatchMode):
+    """Follows every storage an op allocates while active; live bytes and their peak.
+
+    A storage is live while anything (a Python tensor, autograd's saved variables, a view) still
+    references it: a weak reference to the storage itself tells, whatever holds it.
+    """
+
+    def __init__(self, parts: PartTracker):
+        super().__init__()
+        self.parts, self.phase = parts, "forward"
+        self.live: Dict[int, tuple] = {}  # storage id -> (weak ref, bytes, part)
+        self.bytes = 0
+        self.peak = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
+        self.at_peak: Dict[str, Dict[str, int]] = {}  # phase -> live bytes by allocating part
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_leaves(out):
+            if isinstance(t, torch.Tensor):
+                storage = t.untyped_storage()
+                key = storage._cdata
+                if key not in self.live or self.live[key][0].expired():
+                    self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.parts.now)
+        self._update()
+        return out
+
+    def _update(self) -> None:
+        gone = [k for k, (ref, _, _) in self.live.items() if ref.expired()]
+        for k in gone:
+            del self.live[k]
+        self.bytes = sum(n for _, n, _ in self.live.values())
+        if self.bytes > self.peak[self.phase][0]:
+            self.peak[self.phase] = (self.bytes, self.parts.now)
+            self.at_peak[self.phase] = self._by_part()
+
+    def held_by_part(self) -> Dict[str, int]:
+        self._update()
+        return self._by_part()
+
+    def _by_part(self) -> Dict[str, int]:
+        held = defaultdict(int)
+        for _, n, part in self.live.values():
+            held[part] += n
+        return held
+
+
+def probe(setting: str, dtype_name: str, size, args) -> Dict:
+    """One step of ``setting`` at ``size``; bytes per part and peaks (see the module doc)."""
+    ops, checkpoint, efficient = SETTINGS[setting]
+    width, height, batch = size
+    device = torch.device(args.device)
+    fake = device.type == "cpu"
+    amp = DTYPES[dtype_name]
+    with contextlib.ExitStack() as stack:
+        if fake:
+            from torch._subclasses.fake_tensor import FakeTensorMode
+            stack.enter_context(FakeTensorMode(allow_non_fake_inputs=True))
+            # Fake tensors have no values to check (finite pose, invertible K): the checks
+            # are skipped as under torch.compile.
+            stack.enter_context(_no_value_checks())
+        torch.manual_seed(0)
+        model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
+                       efficient=efficient, **(TINY if args.tiny else {}))
+        model = (model if fake else model.to(device)).train()
+        loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
+        ref, src, K, T, depth, normal = make_batch(width, height, batch, args.views, device,
+                                                   planes=args.planes)
+        params = {p.untyped_storage()._cdata for p in model.parameters()}
+        parts = PartTracker(model)
+        saved, seen = defaultdict(int), set()
+
+        def pack(t):
+            key = t.untyped_storage()._cdata
+            if key not in params and key not in seen:
+                seen.add(key)
+                saved[parts.now] += t.untyped_storage().nbytes()
+            return t
+
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+            base = torch.cuda.memory_allocated(device)
+        live = stack.enter_context(LiveTensors(parts))
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+                terms = loss_fn(model(ref, src, K, T), depth, normal, K)
+        held = live.held_by_part()
+        live.phase, parts.stack[0] = "backward", "backward"
+        terms["total"].backward()
+        parts.remove()
+    row = dict(setting=setting, size=f"{width}x{height}", batch=batch, dtype=dtype_name,
+               fake=fake, saved_mb={k: v / MB for k, v in saved.items()},
+               held_mb={k: v / MB for k, v in held.items()},
+               peak_forward_mb=live.peak["forward"][0] / MB, peak_forward_at=live.peak["forward"][1],
+               peak_backward_mb=live.peak["backward"][0] / MB,
+               peak_backward_at=live.peak["backward"][1],
+               at_peak_forward_mb={k: v / MB for k, v in live.at_peak["forward"].items()},
+               at_peak_backward_mb={k: v / MB for k, v in live.at_peak["backward"].items()})
+    row["peak_mb"] = max(row["peak_forward_mb"], row["peak_backward_mb"])
+    if device.type == "cuda":
+        row["cuda_max_allocated_mb"] = (torch.cuda.max_memory_allocated(device) - base) / MB
+    return row
+
+
+@contextlib.contextmanager
+def _no_value_checks():
+    flag = torch.compiler._is_compiling_flag
+    torch.compiler._is_compiling_flag = True
+    try:
+        yield
+    finally:
+        torch.compiler._is_compiling_flag = flag
+
+
+def format_row(row: Dict) -> str:
+    names = [p for p in PARTS + ("mvdnet", "backward")
+             if any(p in row[c] for c in ("saved_mb", "held_mb", "at_peak_backward_mb"))]
+    columns = ("saved_mb", "held_mb", "at_peak_forward_mb", "at_peak_backward_mb")
+    lines = [f"{row['setting']} {row['size']}:{row['batch']} {row['dtype']}"
+             f"{' (fake tensors)' if row['fake'] else ''}; MiB allocated by each part that are",
+             "  part          saved for bw   held after fw   live at fw peak   live at bw peak"]
+    for p in names + ["total"]:
+        vals = [sum(row[c].values()) if p == "total" else row[c].get(p, 0.0) for c in columns]
+        lines.append(f"  {p:<12} {vals[0]:>13.0f} {vals[1]:>15.0f} {vals[2]:>17.0f} "
+                     f"{vals[3]:>17.0f}")
+    lines.append(f"  peak of live tensors: forward {row['peak_forward_mb']:.0f} MiB (in "
+                 f"{row['peak_forward_at']}), backward {row['peak_backward_mb']:.0f} MiB (in "
+                 f"{row['peak_backward_at']})")
+    if "cuda_max_allocated_mb" in row:
+        lines.append(f"  torch.cuda.max_memory_allocated: {row['cuda_max_allocated_mb']:.0f} MiB")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> List[Dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n\n", 1)[1])
+    parser.add_argument("--device", default="cpu", help="cpu (fake tensors) or cuda (measured)")
+    parser.add_argument("--sizes", type=parse_size, nargs="+",
+                        default=[parse_size(s) for s in ("640x480:1", "1920x1080:1")])
+    parser.add_argument("--combos", type=parse_combo, nargs="+",
+                        default=[parse_combo(c) for c in ("efficient:bf16", "torch_best:bf16")])
+    parser.add_argument("--planes", type=int, default=64)
+    parser.add_argument("--views", type=int, default=1)
+    parser.add_argument("--tiny", action="store_true", help="small widths (tests)")
+    parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is available")
+    rows = []
+    for size in args.sizes:
+        for setting, dtype_name in args.combos:
+            row = probe(setting, dtype_name, size, args)
+            row.update(torch=torch.__version__, planes=args.planes, views=args.views)
+            rows.append(row)
+            print(format_row(row), flush=True)
+    if args.json:
+        tmp = f"{args.json}.tmp"
+        with open(tmp, "w") as f:
+            json.dump({"facts": {"torch": torch.__version__, "device": args.device,
+                                 "command": " ".join(sys.argv)}, "rows": rows}, f, indent=1)
+        os.replace(tmp, args.json)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
