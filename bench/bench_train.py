@@ -4,8 +4,15 @@ A training step is forward, all losses (L_z, L_n, L_c), backward and an Adam ste
 random images with a small camera motion. Settings:
 
 - ``authors``: ``ops="reference"`` without checkpointing (the original code's way);
-- ``efficient``: fused ops + activation checkpointing (the memory-efficient setting);
+- ``efficient``: fused ops + activation checkpointing + the efficient formulation
+  (``MVDNet(efficient=True)``: split first convolutions, nested recompute segments);
 - ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16).
+Switches plain PyTorch has (``--cudnn-benchmark``) apply to every row of a run alike.
+
+By default every size runs ``authors:fp32 efficient:fp32 efficient:bf16 torch_best:bf16``, and
+640x480 ``torch_best:fp32`` too. ``authors`` is skipped (status ``skipped``) where its memory,
+extrapolated from its 12979 MiB at 640x480 B=1 fp32 on an H100 (linear in pixels x batch),
+would not fit the card: it would only wait for an out-of-memory error.
 
 Each combination (setting, dtype) runs at each size; fp32 is plain float32, bf16 is
 ``torch.autocast(dtype=torch.bfloat16)``. CUDA: median of ``torch.cuda.Event`` step times after
@@ -15,8 +22,9 @@ are against ``authors`` fp32 at the same size in the same run. Every run is a fl
 being skipped (``--sizes``, ``--combos``, ``--no-inference``); ``--json`` is rewritten after
 every row, so a run cut short keeps what it measured.
 
-    # GPU, everything:
-    PYTHONPATH=.:python python bench/bench_train.py --device cuda --json bench/results/train.json
+    # GPU, everything (about 5 minutes on an H100):
+    PYTHONPATH=.:python python bench/bench_train.py --device cuda --steps 3 --warmup 1 \
+        --json bench/results/train-h100.json
     # one size, the memory-efficient setting only:
     PYTHONPATH=.:python python bench/bench_train.py --device cuda --sizes 1920x1080:1 \\
         --combos efficient:bf16
@@ -39,18 +47,21 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
-from nassd.losses import NASLoss
-from nassd.models import MVDNet
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _timing  # noqa: E402
+from nassd.losses import NASLoss  # noqa: E402
+from nassd.models import MVDNet  # noqa: E402
 
 SETTINGS = {  # name: (ops, checkpoint, efficient formulation)
     "authors": ("reference", False, False),
     "efficient": ("fused", True, True),
     "torch_best": ("reference", True, False),
 }
-DEFAULT_COMBOS = ("authors:fp32", "authors:bf16", "efficient:fp32", "efficient:bf16",
-                  "torch_best:bf16")
-DEFAULT_SIZES = ("320x240:3", "640x480:1", "640x480:3", "1280x960:1", "1920x1080:1",
-                 "1920x1080:4", "3840x2160:1")
+DEFAULT_COMBOS = ("authors:fp32", "efficient:fp32", "efficient:bf16", "torch_best:bf16")
+EXTRA_COMBOS = {(640, 480, 1): ("torch_best:fp32",)}  # added where the sizes are the defaults
+DEFAULT_SIZES = ("320x240:3", "640x480:1", "1920x1080:1", "1920x1080:4", "3840x2160:1")
+# authors fp32 at 640x480 B=1 on an H100 (MiB): its memory is linear in pixels x batch.
+AUTHORS_MB_640x480 = 12979.0
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # Small widths for a CPU smoke check; the layer structure is the full one.
 TINY = dict(feature_channels=8, feature_base=4, feature_blocks=(1, 1, 1, 1), volume_channels=8,
@@ -131,6 +142,20 @@ def _free(device: torch.device) -> Optional[float]:
     return None
 
 
+def authors_would_not_fit(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
+                          device: torch.device) -> Optional[str]:
+    """Why ``authors`` is skipped at ``size`` (None: it runs), from its 640x480 memory."""
+    if setting != "authors" or device.type != "cuda" or args.tiny:
+        return None
+    width, height, batch = size
+    need = AUTHORS_MB_640x480 * width * height * batch / (640 * 480) * args.planes / 64
+    need *= 0.6 if dtype_name != "fp32" else 1.0
+    have = torch.cuda.get_device_properties(device).total_memory / 2**20
+    if need < 0.9 * have:
+        return None
+    return f"skipped (needs ~{need / 1024:.0f} GiB, the card has {have / 1024:.0f})"
+
+
 def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
             device: torch.device, inference: bool = False) -> Dict:
     """One row: median step (or inference) time and peak memory, or the failure's status."""
@@ -139,8 +164,11 @@ def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
     row = dict(setting=("infer-" if inference else "") + setting, size=f"{width}x{height}",
                batch=batch, dtype=dtype_name, step_ms=None, peak_mb=None, status="ok",
                ops=ops, checkpoint=checkpoint and not inference, efficient=efficient,
-               views=args.views,
-               planes=args.planes)
+               views=args.views, planes=args.planes)
+    skip = None if inference else authors_would_not_fit(setting, dtype_name, size, args, device)
+    if skip:
+        row["status"] = skip
+        return row
     state = {}
     try:
         torch.manual_seed(0)
@@ -192,6 +220,14 @@ def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
     return row
 
 
+def combos_at(size: Tuple[int, int, int], args) -> List[Tuple[str, str]]:
+    """The (setting, dtype) pairs run at ``size``: ``--combos``, else the defaults."""
+    if args.combos:
+        return list(args.combos)
+    extra = EXTRA_COMBOS.get(size, ()) if not args.sizes else ()
+    return [parse_combo(c) for c in DEFAULT_COMBOS + tuple(extra)]
+
+
 def card_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -217,10 +253,11 @@ def format_rows(rows: Sequence[Dict]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in table)
 
 
-def _write_json(path: str, rows: List[Dict]) -> None:
+def _write_json(path: str, facts: Dict, rows: List[Dict]) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:
-        json.dump(rows, f, indent=1)
+        json.dump({"facts": facts, "rows": rows}, f, indent=1)
     os.replace(tmp, path)
 
 
@@ -230,11 +267,12 @@ def main(argv=None) -> List[Dict]:
                                      epilog=__doc__.split("\n\n", 1)[1])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--sizes", type=parse_size, nargs="+",
-                        default=[parse_size(s) for s in DEFAULT_SIZES],
                         help=f"WxH:B training sizes (default: {' '.join(DEFAULT_SIZES)})")
     parser.add_argument("--combos", type=parse_combo, nargs="+",
-                        default=[parse_combo(c) for c in DEFAULT_COMBOS],
-                        help=f"SETTING:DTYPE (default: {' '.join(DEFAULT_COMBOS)})")
+                        help=f"SETTING:DTYPE (default: {' '.join(DEFAULT_COMBOS)}; with the "
+                             f"default sizes also torch_best:fp32 at 640x480)")
+    parser.add_argument("--cudnn-benchmark", action="store_true",
+                        help="torch.backends.cudnn.benchmark = True (for every row)")
     parser.add_argument("--no-train", action="store_true", help="skip the training steps")
     parser.add_argument("--no-inference", action="store_true", help="skip the inference runs")
     parser.add_argument("--inference-size", type=parse_size, default=parse_size("640x480:1"))
@@ -248,29 +286,37 @@ def main(argv=None) -> List[Dict]:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device is available")
+    torch.backends.cudnn.benchmark = args.cudnn_benchmark
     card = card_name(device)
-    print(f"NAS training step on {card}; torch {torch.__version__}; {args.views} source view(s), "
-          f"{args.planes} planes{', tiny widths' if args.tiny else ''}", flush=True)
-    jobs = [] if args.no_train else [(s, d, size, False) for size in args.sizes
-                                     for s, d in args.combos]
+    facts = {"card": card, "torch": torch.__version__, "commit": _timing.git_commit(),
+             "command": "python bench/bench_train.py " + " ".join(
+                 argv if argv is not None else sys.argv[1:]),
+             "cudnn_benchmark": args.cudnn_benchmark}
+    print(f"NAS training step on {card}; torch {torch.__version__}; commit {facts['commit']}; "
+          f"{args.views} source view(s), {args.planes} planes{', tiny widths' if args.tiny else ''}"
+          f"{', cudnn.benchmark' if args.cudnn_benchmark else ''}", flush=True)
+    jobs = [] if args.no_train else [(s, d, size, False) for size in (args.sizes or [
+        parse_size(t) for t in DEFAULT_SIZES]) for s, d in combos_at(size, args)]
     if not args.no_inference:
-        # Without gradients checkpointing does nothing: one inference run per (ops, dtype).
+        # Without gradients checkpointing does nothing: one inference run per (ops, formulation,
+        # dtype).
         seen = set()
-        for s, d in args.combos:
-            if (SETTINGS[s][0], d) not in seen:
-                seen.add((SETTINGS[s][0], d))
+        for s, d in args.combos or [parse_combo(c) for c in DEFAULT_COMBOS]:
+            key = (SETTINGS[s][0], SETTINGS[s][2], d)
+            if key not in seen:
+                seen.add(key)
                 jobs.append((s, d, args.inference_size, True))
     rows: List[Dict] = []
     for setting, dtype_name, size, inference in jobs:
         row = run_one(setting, dtype_name, size, args, device, inference)
-        row.update(card=card, torch=torch.__version__)
+        row.update(card=card, torch=torch.__version__, commit=facts["commit"])
         rows.append(row)
         print(f"  {row['setting']} {row['size']}:{row['batch']} {dtype_name}: "
               f"{row['step_ms'] if row['step_ms'] is None else round(row['step_ms'], 1)} ms, "
               f"{row['peak_mb'] if row['peak_mb'] is None else round(row['peak_mb'])} MiB, "
               f"{row['status']}", file=sys.stderr, flush=True)
         if args.json:
-            _write_json(args.json, rows)
+            _write_json(args.json, facts, rows)
     print(format_rows(rows))
     return rows
 
