@@ -100,7 +100,10 @@ class TrainConfig:
     device: str = "auto"
     amp: str = "none"
     ops: str = "fused"
-    checkpoint_activations: bool = False
+    # Memory: the efficient formulation of MVDNet (MVDNet(efficient=True)) and activation
+    # checkpointing; None: on when training on a GPU, where memory limits the resolution.
+    efficient: Optional[bool] = None
+    checkpoint_activations: Optional[bool] = None
     accumulate: int = 1                   # micro-batches per optimizer step
     sync_bn: bool = False                 # SyncBatchNorm under DDP (CUDA only)
     init_from: Optional[str] = None       # stage-1 checkpoint that initialises stage 2
@@ -111,6 +114,14 @@ class TrainConfig:
     val_samples: int = 50
     skip_nonfinite: bool = False
     time_budget: Optional[float] = None   # seconds; stop (and checkpoint) when spent
+
+    def memory(self, device) -> tuple[bool, bool]:
+        """(checkpoint_activations, efficient) on ``device``, the unset ones by its type."""
+        on_gpu = getattr(device, "type", str(device)) == "cuda"
+        efficient = on_gpu if self.efficient is None else bool(self.efficient)
+        checkpoint = (on_gpu if self.checkpoint_activations is None
+                      else bool(self.checkpoint_activations))
+        return checkpoint, efficient
 
     @property
     def lr(self) -> float:

@@ -147,7 +147,7 @@ def run_demo(args: argparse.Namespace) -> int:
                                            batch_size=4)
         return reports
 
-    untrained_model = build_model(config).to(device)
+    untrained_model = build_model(config, device).to(device)
     eval_start = time.perf_counter()
     untrained = evaluate_all(untrained_model, "untrained", draw=False)
     eval_seconds = time.perf_counter() - eval_start

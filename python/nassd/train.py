@@ -43,7 +43,8 @@ from .precision import autocast, grad_scaler
 # Settings a resumed run may change; everything else comes from the checkpoint, so that the
 # continuation is the same run.
 RESUMABLE_CHANGES = ("steps", "time_budget", "log_every", "ckpt_every", "keep_last", "val_every",
-                     "val_samples", "device", "ops", "checkpoint_activations", "out_dir",
+                     "val_samples", "device", "ops", "checkpoint_activations", "efficient",
+                     "out_dir",
                      "skip_nonfinite")
 _TERMS = ("total", "depth", "depth_init", "normal", "consistency")
 
@@ -62,11 +63,13 @@ class TrainResult:
     skipped: int = 0                            # steps skipped for a non-finite loss
 
 
-def build_model(config: TrainConfig) -> NASModel:
-    """The untrained model of a configuration; its initial weights follow from ``config.seed``."""
+def build_model(config: TrainConfig, device="cpu") -> NASModel:
+    """The untrained model of a configuration for ``device`` (its memory settings follow the
+    device: :meth:`TrainConfig.memory`); its initial weights follow from ``config.seed``."""
     torch.manual_seed(config.seed)
-    return NASModel.build(**config.model.build_kwargs(), ops=config.ops,
-                          checkpoint=config.checkpoint_activations)
+    checkpoint, efficient = config.memory(device)
+    return NASModel.build(**config.model.build_kwargs(), ops=config.ops, checkpoint=checkpoint,
+                          efficient=efficient)
 
 
 def lr_factor(config: TrainConfig, step: int) -> float:
@@ -161,7 +164,7 @@ class _Trainer:
             num_workers=config.data.workers, pin_memory=self.device.type == "cuda")
         self.val_data = self._validation_data() if context.is_main else None
 
-        self.model = build_model(config).to(self.device)
+        self.model = build_model(config, self.device).to(self.device)
         if config.model.stage == 2 and ckpt is None:
             if not config.init_from:
                 raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
@@ -378,8 +381,12 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--amp", choices=AMP_MODES, help="mixed precision (default none)")
     parser.add_argument("--ops", choices=("fused", "reference"),
                         help="nassd_ext kernels (default) or the pure-torch references")
-    parser.add_argument("--checkpoint-activations", action="store_true", default=None,
-                        help="recompute activations in backward to save memory")
+    parser.add_argument("--checkpoint-activations", action=argparse.BooleanOptionalAction,
+                        default=None, help="recompute activations in backward to save memory "
+                                           "(default: on a GPU)")
+    parser.add_argument("--efficient", action=argparse.BooleanOptionalAction, default=None,
+                        help="MVDNet's memory-efficient formulation of the same function "
+                             "(default: on a GPU)")
     parser.add_argument("--device", help="auto (default), cpu, cuda, cuda:1, ...")
     parser.add_argument("--sync-bn", action="store_true", default=None,
                         help="SyncBatchNorm across DDP processes (CUDA)")
@@ -409,7 +416,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         "accumulate": args.accumulate, "data.workers": args.workers,
         "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
         "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
-        "checkpoint_activations": args.checkpoint_activations, "device": args.device,
+        "checkpoint_activations": args.checkpoint_activations, "efficient": args.efficient,
+        "device": args.device,
         "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
         "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
         "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,
