@@ -1,0 +1,54 @@
+"""The memory probe and the loss-curve check (bench/), at tiny sizes on the CPU."""
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                "bench"))
+import loss_curve  # noqa: E402
+import probe_memory  # noqa: E402
+
+from model_helpers import single_thread  # noqa: E402
+
+_single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
+
+
+def test_probe_counts_what_each_setting_keeps():
+    rows = {r["setting"]: r for r in probe_memory.main(
+        ["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos", "authors:fp32",
+         "torch_best:fp32", "efficient:fp32"])}
+    saved = {k: sum(r["saved_mb"].values()) for k, r in rows.items()}
+    held = {k: sum(r["held_mb"].values()) for k, r in rows.items()}
+    # Checkpointing keeps less than the authors' formulation; the efficient one less again.
+    assert saved["authors"] > saved["torch_best"] > saved["efficient"] > 0
+    assert held["torch_best"] > held["efficient"]
+    for r in rows.values():
+        assert r["fake"] and set(r["saved_mb"]) <= {"features", "aggregation", "context", "nnet",
+                                                    "mvdnet"}
+        assert r["peak_mb"] >= sum(r["held_mb"].values()) > 0
+        assert sum(r["at_peak_backward_mb"].values()) == pytest.approx(r["peak_backward_mb"])
+
+
+def test_loss_curve_check_flags_diverging_curves():
+    same = loss_curve.check({"reference": [2.0, 1.5, 1.0], "efficient": [2.0, 1.5001, 1.0]},
+                            first=2, first_rtol=1e-3, final_rtol=0.05)
+    assert same["ok"] and same["first_max_rel"] == pytest.approx(1e-4 / 1.5)
+    apart = loss_curve.check({"reference": [2.0, 1.5, 1.0], "efficient": [2.0, 1.6, 1.0]},
+                             first=2, first_rtol=1e-3, final_rtol=0.05)
+    assert not apart["first_ok"] and not apart["ok"]
+    with pytest.raises(ValueError, match="20 needed"):
+        loss_curve.check({"reference": [1.0], "efficient": [1.0]}, 20, 1e-3, 0.05)
+
+
+def test_loss_curve_runs_nassd_train_both_ways(tmp_path):
+    record = loss_curve.main(["--out", str(tmp_path), "--device", "cpu", "--tiny", "--steps", "2",
+                              "--first", "2", "--size", "32x48", "--scenes", "3", "--planes", "8"])
+    losses = record["losses"]
+    assert len(losses["reference"]) == len(losses["efficient"]) == 2
+    assert record["check"]["ok"], record["check"]
+    assert "--no-efficient" in record["commands"]["reference"]
+    saved = json.loads((tmp_path / "loss_curve.json").read_text())
+    assert saved["losses"] == losses
+    assert (tmp_path / "loss_curve.png").stat().st_size > 0
