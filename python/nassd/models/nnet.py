@@ -89,15 +89,16 @@ class NormalHead(nn.Module):
             x = split_conv3d(conv.weight[:, 3:], vs)
             x = coordinate_conv3d(x, conv.weight[:, :3],
                                   *voxel_coordinate_factors(depths, K, h, w, dtype=coord_dtype))
-            x = bn(x)
-            for layer in list(self.wc0)[1:]:
-                x = layer(x)
-            return x
+            return self.wc0[1](bn(x))
 
         ck = self.checkpoint
 
         def to_slices(*vs):
-            x = checkpointed(ck, self.wc0, first_split if self.efficient else first, *vs)
+            if self.efficient:  # one segment per layer: a layer's activations at a time
+                x = checkpointed(ck, self.wc0[:2], first_split, *vs)
+                x = checkpointed(ck, self.wc0[2:], self.wc0[2:], x)
+            else:
+                x = checkpointed(ck, self.wc0, first, *vs)
             for pool in self.pools:
                 x = checkpointed(ck, pool, pool, x)
             return x
