@@ -53,9 +53,9 @@ class CostAggregation(nn.Module):
     ``efficient`` computes the same function with fewer volumes: in concat mode the first
     convolution reads the reference features as 2D maps and only the warped source half as a
     volume (:func:`~nassd.models.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
-    under checkpointing dres1..dres4 form one segment around their per-block segments, so only
-    dres0's and dres4's outputs are kept between forward and backward; and the features for NNet
-    are returned as the pair (dres0 output, dres4 output) instead of their concatenation.
+    under checkpointing dres1..dres4 are nested segments (:meth:`_through`), so only dres0's
+    and dres4's outputs are kept between forward and backward; and the features for NNet are
+    returned as the pair (dres0 output, dres4 output) instead of their concatenation.
 
     Returns:
         cost (B,1,D,h,w) and features (B,2*channels,D,h,w) = [dres0 output; dres4 output], the
@@ -117,8 +117,6 @@ class CostAggregation(nn.Module):
         """ref_feat, src_feat (B,C,h,w); K (B,3,3) at the features' resolution; depths (B,D)."""
         ck = self.checkpoint
         x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref, depths)
-        # The outer segment keeps x0 only; its recomputation in backward rebuilds the inputs of
-        # the per-block segments, one block's activations at a time.
         x = self._through(len(self.dres), x0) if ck and self.efficient else self._residuals(x0)
         cost = checkpointed(ck, self.classify, self.classify, x)
         return cost, ((x0, x) if self.efficient else torch.cat([x0, x], 1))

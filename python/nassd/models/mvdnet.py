@@ -93,8 +93,8 @@ class MVDNet(nn.Module):
             :class:`~nassd.models.cost_volume.CostAggregation` and
             :class:`~nassd.models.nnet.NormalHead`): the concat volume, NNet's input
             concatenation and its coordinate volume never exist, and under checkpointing the
-            residual 3D blocks keep one volume between forward and backward. Same parameters
-            and outputs; a switch like ``ops`` and ``checkpoint``.
+            3D layers keep only dres0's and dres4's outputs between forward and backward.
+            Same parameters and outputs; a switch like ``ops`` and ``checkpoint``.
 
     Inputs must have H and W divisible by 4 (checked).
     """
