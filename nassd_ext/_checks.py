@@ -163,3 +163,21 @@ def depth_normal_consistency(depth, normal, K, mask, reduction, beta=1.0, scale=
         raise ValueError(f"scale must be finite, got {scale}")
     if not (math.isfinite(eps) and eps >= 0):
         raise ValueError(f"eps must be finite and >= 0, got {eps}")
+
+
+def soft_argmin_depth(cost, depths, factor) -> None:
+    tensor("cost", cost, (5,), "(B,1,D,h,w) matching cost")
+    if cost.shape[1] != 1:
+        raise ValueError(f"cost must be (B,1,D,h,w), got shape {tuple(cost.shape)}")
+    floating("cost", cost)
+    B, _, D = cost.shape[:3]
+    if D < 1:
+        raise ValueError(f"cost must have at least one plane (D >= 1), got shape {tuple(cost.shape)}")
+    tensor("depths", depths, (2,), "(B,D) plane depths")
+    floating("depths", depths)
+    if tuple(depths.shape) != (B, D):
+        raise ValueError(f"depths must be (B,D) = {(B, D)} for cost of shape {tuple(cost.shape)}, "
+                         f"got shape {tuple(depths.shape)}")
+    same_device("cost", cost, depths=depths)
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        raise ValueError(f"factor must be a positive integer, got {factor!r}")

@@ -137,3 +137,35 @@ def _consistency_backward(ctx, grad):
 
 torch.library.register_autograd("nassd::depth_normal_consistency", _consistency_backward,
                                 setup_context=_consistency_setup)
+
+
+# --- soft_argmin_depth ---------------------------------------------------------------------------
+def _soft_argmin_dtype(cost):
+    return torch.float64 if cost.dtype == torch.float64 else torch.float32
+
+
+@torch.library.register_fake("nassd::soft_argmin_depth")
+def _(cost, depths, factor):
+    B, _, D, h, w = cost.shape
+    return cost.new_empty((B, 1, factor * h, factor * w), dtype=_soft_argmin_dtype(cost))
+
+
+@torch.library.register_fake("nassd::_soft_argmin_depth_backward")
+def _(grad, cost, depths, factor):
+    return torch.empty_like(cost)
+
+
+def _soft_argmin_setup(ctx, inputs, output):
+    # Only the low-resolution cost is kept; backward recomputes the softmax per pixel.
+    ctx.save_for_backward(inputs[0], inputs[1])
+    ctx.factor = inputs[2]
+
+
+def _soft_argmin_backward(ctx, grad):
+    cost, depths = ctx.saved_tensors
+    return (_ops._soft_argmin_depth_backward(grad.contiguous(), cost, depths, ctx.factor),
+            None, None)
+
+
+torch.library.register_autograd("nassd::soft_argmin_depth", _soft_argmin_backward,
+                                setup_context=_soft_argmin_setup)

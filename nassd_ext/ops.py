@@ -13,7 +13,8 @@ import torch
 from . import _checks
 from ._loader import require
 
-__all__ = ["plane_sweep_volume", "slice_net", "normalized_slice_sum", "depth_normal_consistency"]
+__all__ = ["plane_sweep_volume", "slice_net", "normalized_slice_sum", "depth_normal_consistency",
+           "soft_argmin_depth"]
 
 def _autocast_dtype(x: torch.Tensor) -> Optional[torch.dtype]:
     """The autocast dtype active for x's device, or None outside autocast.
@@ -163,3 +164,33 @@ def depth_normal_consistency(depth: torch.Tensor, normal: torch.Tensor, K: torch
     require()
     return torch.ops.nassd.depth_normal_consistency(depth, normal, K, mask, float(beta),
                                                     float(scale), float(eps), reduction)
+
+
+def soft_argmin_depth(cost: torch.Tensor, depths: torch.Tensor, factor: int) -> torch.Tensor:
+    """DPSNet's soft-argmin at image resolution, fused: depth = ``1 / max(E[1/z], floor)``.
+
+    The cost of every plane is upsampled bilinearly by ``factor`` (image pixel v reads the cost at
+    ``v / factor``, the border repeated: ``nassd_ext.reference.upsample_to_image``), a softmax over
+    the planes gives ``p_k`` at every image pixel, and the expected inverse depth
+    ``E = sum_k p_k / z_k`` is clamped at 1% of the smallest finite plane's inverse depth (so a
+    distribution on the plane at infinity gives a large, finite depth) and inverted.
+    No (B,D,H,W) tensor is materialised, in forward or backward: backward recomputes the
+    upsampled cost and the softmax per pixel. For the distribution itself (confidence maps,
+    pictures) use ``nassd_ext.reference.plane_probability``.
+
+    Args:
+        cost: (B,1,D,h,w) matching cost (higher = likelier), any float dtype.
+        depths: (B,D) plane depths in metres, positive; ``inf`` is the plane at infinity.
+        factor: integer upsampling factor; the output is (factor*h, factor*w).
+
+    Returns:
+        (B,1,H,W) depth, float32 (float64 for float64 cost), also under autocast.
+
+    Gradients flow to ``cost``; ``depths`` receives none.
+
+    Example:
+        >>> depth = soft_argmin_depth(cost, depths, 4)  # (B,1,4h,4w)
+    """
+    _checks.soft_argmin_depth(cost, depths, factor)
+    require()
+    return torch.ops.nassd.soft_argmin_depth(cost, depths, int(factor))

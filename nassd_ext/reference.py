@@ -15,7 +15,8 @@ import torch.nn.functional as F
 
 from . import _checks
 
-__all__ = ["plane_sweep_volume", "slice_net", "normalized_slice_sum", "depth_normal_consistency"]
+__all__ = ["plane_sweep_volume", "slice_net", "normalized_slice_sum", "depth_normal_consistency",
+           "soft_argmin_depth"]
 
 
 def _opmath(dtype: torch.dtype) -> torch.dtype:
@@ -190,3 +191,48 @@ def _depth_normal_consistency(depth, normal, K, mask, beta, scale, eps, reductio
     if reduction == "sum":
         return total.to(depth.dtype)
     return (total / valid.sum().clamp(min=1)).to(depth.dtype)
+
+
+def upsample_to_image(x: torch.Tensor, factor: int, mode: str = "bilinear") -> torch.Tensor:
+    """Upsample (B,C,h,w) by an integer ``factor`` in the pixel convention of DESIGN §2.
+
+    Feature pixel i sits on image pixel ``factor * i`` (stride-2 convs with padding 1), so image
+    pixel v reads the feature map at ``v / factor``; beyond the last feature pixel the border is
+    repeated. Implemented as a one-pixel replicate pad and an ``align_corners=True`` resize to
+    ``factor * h + 1`` samples, cropped to ``factor * h``. (The authors used
+    ``align_corners=False``, which shifts the result by 1.5 image pixels at factor 4.)
+    """
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (0, 1, 0, 1), mode="replicate")
+    up = F.interpolate(padded, (factor * h + 1, factor * w + 1), mode=mode, align_corners=True)
+    return up[..., :factor * h, :factor * w]
+
+
+# The expected inverse depth is clamped at this fraction of the smallest finite plane's.
+SOFT_ARGMIN_FLOOR = 1e-2
+
+
+def plane_probability(cost: torch.Tensor, factor: int) -> torch.Tensor:
+    """The (B,D,H,W) softmax over planes of the cost (B,1,D,h,w) upsampled by ``factor``.
+
+    Computed in float32 (float64 for float64 cost), also under autocast.
+    """
+    with _no_autocast(cost):
+        logits = upsample_to_image(cost[:, 0].to(_opmath(cost.dtype)), factor)
+        return torch.softmax(logits, 1)
+
+
+def soft_argmin_depth(cost: torch.Tensor, depths: torch.Tensor, factor: int) -> torch.Tensor:
+    """Depth by soft-argmin over inverse depth; see :func:`nassd_ext.soft_argmin_depth`.
+
+    ``1 / max(sum_k p_k / z_k, floor)`` with p = :func:`plane_probability`; the whole (B,D,H,W)
+    distribution is materialised (and kept for backward), which the fused op avoids.
+    """
+    _checks.soft_argmin_depth(cost, depths, factor)
+    probability = plane_probability(cost, factor)
+    with _no_autocast(cost):
+        inv = 1.0 / depths.to(probability.dtype)  # inf -> 0
+        finite = torch.where(inv > 0, inv, torch.full_like(inv, float("inf")))
+        floor = finite.amin(1) * SOFT_ARGMIN_FLOOR
+        expected = (probability * inv.view(*inv.shape, 1, 1)).sum(1, keepdim=True)
+        return 1.0 / torch.maximum(expected, floor.view(-1, 1, 1, 1))

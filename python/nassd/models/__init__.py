@@ -11,10 +11,10 @@ from .features import SPPFeatureExtractor
 from .mvdnet import FEATURE_STRIDE, MVDNet, MVDNetOutput
 from .nas import NASModel
 from .nnet import AUTHORS_DILATIONS, PAPER_DILATIONS, NormalHead
-from .regression import soft_argmin_depth, upsample_to_image
+from .regression import plane_probability, soft_argmin_depth, upsample_to_image
 
 __all__ = ["MVDNet", "MVDNetOutput", "NASModel", "ConsistencyModule", "NormalHead",
            "SPPFeatureExtractor", "CostAggregation", "ContextAggregation", "SliceNet",
            "plane_depths", "scale_intrinsics", "voxel_coordinates", "soft_argmin_depth",
-           "upsample_to_image", "resolve_ops", "OPS", "FEATURE_STRIDE", "PAPER_DILATIONS",
+           "upsample_to_image", "plane_probability", "resolve_ops", "OPS", "FEATURE_STRIDE", "PAPER_DILATIONS",
            "AUTHORS_DILATIONS"]

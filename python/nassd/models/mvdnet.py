@@ -173,13 +173,17 @@ class MVDNet(nn.Module):
         if S > 1:
             cost = cost / S
             volume = volume / S if volume is not None else None
-        # The full-resolution (B,D,H,W) softmax is recomputed in backward under checkpointing.
-        regress = lambda c: soft_argmin_depth(c, depths, FEATURE_STRIDE)  # noqa: E731
-        depth_init, _ = checkpointed(self.checkpoint, None, regress, cost)
+        # The reference's full-resolution (B,D,H,W) softmax is recomputed in backward under
+        # checkpointing; the fused op keeps only the low-resolution cost by itself.
+        def regress(c, with_probability=False):
+            return soft_argmin_depth(c, depths, FEATURE_STRIDE, self.ops, with_probability)
+
+        recompute = self.checkpoint and self.ops == "reference"
+        depth_init, _ = checkpointed(recompute, None, regress, cost)
         cost = self.context(cost, ref_feat)
-        depth, probability = checkpointed(self.checkpoint, None, regress, cost)
+        depth, probability = checkpointed(recompute, None, regress, cost, return_probability)
         normal = None
         if self.nnet is not None:
             normal = self.nnet(volume, depths, K4, out_factor=FEATURE_STRIDE)
         return MVDNetOutput(depth_init=depth_init, depth=depth, normal=normal,
-                            probability=probability if return_probability else None)
+                            probability=probability)
