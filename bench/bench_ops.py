@@ -23,6 +23,7 @@ import _timing  # noqa: E402
 import bench_depth_normal_consistency  # noqa: E402
 import bench_normalized_slice_sum  # noqa: E402
 import bench_plane_sweep_volume  # noqa: E402
+import bench_soft_argmin_depth  # noqa: E402
 
 import nassd_ext  # noqa: E402
 
@@ -32,11 +33,13 @@ CUDA_SIZES = {
                            (1, 32, 64, 270, 480), (1, 32, 192, 120, 160)],
     "depth_normal_consistency": [(4, 240, 320), (4, 480, 640), (2, 960, 1280), (2, 1080, 1920)],
     "normalized_slice_sum": [(4, 8, 3, 120, 160), (1, 8, 3, 270, 480), (4, 8, 3, 480, 640)],
+    "soft_argmin_depth": [(4, 64, 60, 80), (1, 64, 120, 160), (1, 64, 270, 480)],
 }
 CPU_SIZES = {
     "plane_sweep_volume": [(1, 32, 64, 120, 160)],
     "depth_normal_consistency": [(4, 240, 320)],
     "normalized_slice_sum": [(4, 8, 3, 240, 320)],
+    "soft_argmin_depth": [(1, 64, 60, 80)],
 }
 
 
@@ -61,6 +64,11 @@ def _bytes(row: Dict) -> int:
         B, S, C, H, W = size
         x, y = B * S * C * H * W, B * C * H * W
         return item * (x + y + (y + x + x if bwd else 0))
+    if row["op"] == "soft_argmin_depth":
+        B, D, h, w = size
+        cost, depth = B * D * h * w, B * 16 * h * w  # the depth is float32, 4h x 4w
+        # backward: read the cost and the depth's gradient, write the cost's gradient
+        return item * (cost + (2 * cost if bwd else 0)) + 4 * (depth + (depth if bwd else 0))
     raise KeyError(row["op"])
 
 
@@ -71,6 +79,7 @@ def run(device: torch.device, dtype: torch.dtype, warmup: int, iters: int) -> Li
     rows += bench_depth_normal_consistency.run(device, sizes["depth_normal_consistency"], dtype,
                                               warmup, iters)
     rows += bench_normalized_slice_sum.run(device, sizes["normalized_slice_sum"], dtype, warmup, iters)
+    rows += bench_soft_argmin_depth.run(device, sizes["soft_argmin_depth"], dtype, warmup, iters)
     bandwidth = _timing.copy_bandwidth_gbs(device, 1024 if device.type == "cuda" else 256)
     for row in rows:
         row.setdefault("mode", "")
