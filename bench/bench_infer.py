@@ -104,7 +104,7 @@ def run_one(setting: str, dtype: str, size, args, device: torch.device,
         depth = out.final_depth.float()
         if baseline is not None:
             row.update(depth_agreement(depth, baseline))
-            row["tolerance"] = DEPTH_TOLERANCE["fp32" if dtype == "fp32" else "bf16"]
+            row["tolerance"] = list(DEPTH_TOLERANCE["fp32" if dtype == "fp32" else "bf16"])
             row["agrees"] = agrees(row, AMP[dtype])
             if not row["agrees"] and row["status"] == "ok":
                 row["status"] = "depth differs"

@@ -212,6 +212,9 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
     parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+    parser.add_argument("--fast", action="store_true",
+                        help="on a GPU: bf16, channels-last 3D convolutions and torch.compile "
+                             "(eager if compiling fails); prints the time per stage")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_evaluate)
     return parser
@@ -228,6 +231,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     ckpt = load_checkpoint(args.checkpoint)
     model, config = model_from_checkpoint(ckpt, ops=args.ops, path=args.checkpoint)
     model.to(device)
+    if args.fast:
+        from .models.inference import fast_inference
+
+        model = fast_inference(model, device)
     data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
     depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
     summaries, rows = {}, {}
@@ -240,6 +247,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                 batch_size=args.batch_size)
         summaries[label], rows[label] = report.summary, report.rows
     print(format_report(flatten(summaries)))
+    if hasattr(model, "stage_times"):
+        from .models.inference import format_stage_times
+
+        print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(args.checkpoint), "step": int(ckpt["step"]),
         "depth_range": list(depth_range)})

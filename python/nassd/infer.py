@@ -28,6 +28,7 @@ from .data.sample import load_image
 from .datasets import network_size, resize_sample
 from .distributed import choose_device
 from .evaluate import run_model, to_device
+from .models.inference import FastInference, fast_inference, format_stage_times
 from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png
 
 
@@ -144,6 +145,9 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
     parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+    parser.add_argument("--fast", action="store_true",
+                        help="on a GPU: bf16, channels-last 3D convolutions and torch.compile "
+                             "(eager if compiling fails); prints the time per stage")
     parser.set_defaults(func=run_infer)
     return parser
 
@@ -168,7 +172,11 @@ def run_infer(args: argparse.Namespace) -> int:
                                           path=args.checkpoint)
     model.to(device)
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
+    if args.fast:
+        model = fast_inference(model, device)
     output = run_model(model, batch, args.amp, return_probability=True)
+    if isinstance(model, FastInference):
+        print(f"time per stage (includes compilation): {format_stage_times(model.stage_times(0))}")
     written = write_outputs(args.out_dir, sample, output,
                             config.model.mindepth * config.model.num_planes, args.min_confidence)
     print(f"wrote {', '.join(written)} to {args.out_dir}")

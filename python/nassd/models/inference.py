@@ -183,8 +183,7 @@ class FastInference(nn.Module):
         except Exception as exc:  # noqa: BLE001 (any compile failure falls back to eager)
             if not self.compiled or isinstance(exc, torch.cuda.OutOfMemoryError):
                 raise
-            self._use_eager(f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
-                            if str(exc) else type(exc).__name__)
+            self._use_eager(f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
             if self._clock:
                 self._clock = _StageClock(device)
                 total = self._clock.now()

@@ -1,0 +1,93 @@
+"""Fast inference (nassd.models.inference) and its benchmark, on the CPU at a tiny size."""
+import json
+import os
+import sys
+
+import pytest
+import torch
+
+from nassd.models import MVDNet
+from nassd.models.inference import (DEPTH_TOLERANCE, FastInference, agrees, depth_agreement,
+                                    fast_inference)
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
+import bench_infer  # noqa: E402
+from bench_train import TINY, make_batch  # noqa: E402
+
+
+def tiny_model(seed=0):
+    torch.manual_seed(seed)
+    return MVDNet(num_planes=8, mindepth=0.5, **TINY).eval()
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch(32, 24, 1, 2, "cpu", planes=8)[:4]
+
+
+@pytest.fixture(scope="module")
+def eager_depth(batch):
+    with torch.no_grad():
+        return tiny_model()(*batch).depth
+
+
+def test_bf16_channels_last_agrees_with_eager_fp32(batch, eager_depth):
+    runner = FastInference(tiny_model(), amp="bf16", channels_last=True, compile=False,
+                           time_stages=True)
+    convs = [m for m in runner.modules() if isinstance(m, torch.nn.Conv3d)]
+    assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last_3d)
+                         for m in convs)
+    out = runner(*batch)
+    assert out.depth.dtype == torch.float32
+    agreement = depth_agreement(out.depth, eager_depth)
+    assert agrees(agreement, "bf16"), agreement
+    times = runner.stage_times(skip=0)
+    assert set(times) == {"features", "aggregation", "context", "nnet", "other", "total"}
+    assert times["total"] >= times["features"] + times["aggregation"] > 0
+
+
+def test_compile_failure_falls_back_to_eager(batch, eager_depth):
+    def broken_backend(gm, example_inputs):
+        raise RuntimeError("no compiler here")
+
+    runner = FastInference(tiny_model(), amp="none", channels_last=False, backend=broken_backend)
+    with pytest.warns(RuntimeWarning, match="torch.compile failed"):
+        out = runner(*batch)
+    assert "no compiler here" in runner.fallback_reason and not runner.compiled
+    torch.testing.assert_close(out.depth, eager_depth)
+    torch.testing.assert_close(runner(*batch).depth, eager_depth)  # eager for good
+
+
+def test_depth_agreement_and_tolerance():
+    ref = torch.full((1, 1, 10, 10), 2.0)
+    off = ref.clone()
+    off[0, 0, 0, :5] = 2.2  # 5% of the pixels 10% off
+    a = depth_agreement(off, ref)
+    assert a["depth_rel_median"] == 0.0 and a["depth_rel_p99"] == pytest.approx(0.1, rel=1e-5)
+    assert agrees(a, "bf16") and not agrees(a, "none")
+    assert DEPTH_TOLERANCE["fp32"][1] < 0.1 <= DEPTH_TOLERANCE["bf16"][1]
+    with pytest.raises(ValueError, match="amp must be"):
+        FastInference(tiny_model(), amp="fp8")
+
+
+def test_fast_flag_keeps_eager_model_off_gpu():
+    model = tiny_model()
+    with pytest.warns(RuntimeWarning, match="no effect on cpu"):
+        assert fast_inference(model, torch.device("cpu")) is model
+
+
+def test_bench_infer_tiny(tmp_path):
+    # The fast path compiled (traced by dynamo, run eagerly) against the eager fp32 baseline,
+    # which the script always runs first and reports only when asked for.
+    path = tmp_path / "infer.json"
+    rows = bench_infer.main(["--device", "cpu", "--tiny", "--sizes", "32x24:1", "--planes", "8",
+                             "--iters", "1", "--warmup", "1", "--compile-backend", "eager",
+                             "--settings", "fast:fp32", "--json", str(path)])
+    saved = json.loads(path.read_text())
+    assert saved["rows"] == rows and saved["facts"]["card"] and saved["facts"]["command"]
+    (row,) = rows
+    assert (row["setting"], row["dtype"], row["status"]) == ("fast", "fp32", "ok")
+    for key in ("size", "batch", "step_ms", "peak_mb", "card", "torch", "commit", "command"):
+        assert key in row
+    assert row["step_ms"] > 0 and row["stages_ms"]["total"] > 0
+    assert row["agrees"] and row["depth_rel_p99"] <= DEPTH_TOLERANCE["fp32"][1]
