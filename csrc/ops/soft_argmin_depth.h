@@ -1,6 +1,6 @@
 #pragma once
 // Shared by the CPU and CUDA kernels of nassd::soft_argmin_depth: the input checks and the
-// bilinear taps of the upsampling (DESIGN §3.4, the pixel convention of upsample_to_image).
+// bilinear taps of the upsampling (DESIGN §3.5, the pixel convention of upsample_to_image).
 #include <ATen/ATen.h>
 #include <c10/macros/Macros.h>
 

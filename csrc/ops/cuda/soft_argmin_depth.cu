@@ -1,4 +1,4 @@
-// CUDA kernels of nassd::soft_argmin_depth (DPSNet's soft-argmin at image resolution, DESIGN §3.4)
+// CUDA kernels of nassd::soft_argmin_depth (DPSNet's soft-argmin at image resolution, DESIGN §3.5)
 // and of its backward op. With l_k the cost of plane k upsampled bilinearly to an image pixel,
 // p_k = softmax_k(l_k), w_k = 1 / z_k and E = sum_k p_k w_k, the depth is 1 / max(E, floor).
 //
