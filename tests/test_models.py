@@ -58,7 +58,7 @@ def test_soft_argmin_of_a_peaked_cost_is_the_plane_depth():
     depths = plane_depths(8, 0.5)
     cost = torch.full((1, 1, 8, 2, 3), -50.0)
     cost[:, :, 3] = 50.0
-    depth, prob = soft_argmin_depth(cost, depths, 4)
+    depth, prob = soft_argmin_depth(cost, depths, 4, return_probability=True)
     assert depth.shape == (1, 1, 8, 12) and prob.shape == (1, 8, 8, 12)
     torch.testing.assert_close(depth, torch.full_like(depth, 0.5 * 8 / 3))
     cost = torch.full((1, 1, 8, 2, 3), -50.0)
