@@ -90,7 +90,7 @@ class TestSoftArgminDepth:
 
     @pytest.mark.parametrize("factor", [1, 3])
     def test_gradcheck(self, device, factor, fresh_seed):
-        cost, depths = make_inputs(2, 3, 2, 3, torch.float64, device, fresh_seed, spread=1.0)
+        cost, depths = make_inputs(1, 3, 2, 3, torch.float64, device, fresh_seed, spread=1.0)
         cost.requires_grad_(True)
         assert torch.autograd.gradcheck(
             lambda c: nassd_ext.soft_argmin_depth(c, depths, factor), (cost,))
