@@ -48,7 +48,7 @@ def _bytes(row: Dict) -> int:
     if row["op"] == "plane_sweep_volume":
         B, C, D, H, W = size
         out_c = {"concat": 2 * C, "warp": C}.get(row["mode"].split("(")[0], None)
-        out_c = out_c if out_c is not None else int(row["mode"].split("G=")[1].rstrip(")"))
+        out_c = out_c if out_c is not None else int(row["mode"].split("G=")[1].split(")")[0])
         feats = 2 * B * C * H * W  # ref and src (src has the size of ref here)
         vol = B * out_c * D * H * W
         # backward: read the volume's gradient and the features again, write both feature grads
@@ -68,6 +68,10 @@ def run(device: torch.device, dtype: torch.dtype, warmup: int, iters: int) -> Li
     sizes = CUDA_SIZES if device.type == "cuda" else CPU_SIZES
     rows = []
     rows += bench_plane_sweep_volume.run(device, sizes["plane_sweep_volume"], dtype, warmup, iters)
+    if device.type == "cuda":
+        # The cost of the deterministic backward: the same planes per pixel take the scatter.
+        rows += bench_plane_sweep_volume.run(device, [(4, 32, 64, 120, 160)], dtype, warmup, iters,
+                                             modes=(("concat", 1),), per_pixel=True)
     rows += bench_depth_normal_consistency.run(device, sizes["depth_normal_consistency"], dtype,
                                               warmup, iters)
     rows += bench_normalized_slice_sum.run(device, sizes["normalized_slice_sum"], dtype, warmup, iters)

@@ -2,7 +2,10 @@
 
 Times the forward and the forward + backward (to ref and src) of the kernel and of the pure-torch
 reference (sampling grid + grid_sample) in the same run, on realistic plane-sweep geometry
-(DPSNet planes, plane 0 at infinity, a small camera motion). CPU: median of time.perf_counter over
+(DPSNet planes, plane 0 at infinity, a small camera motion); with ``per_pixel`` the same planes
+as per-pixel hypotheses (B,D,H,W), whose CUDA backward is the non-deterministic scatter with
+atomics (plane depths take the deterministic gather), so the pair of rows is the cost of
+determinism. CPU: median of time.perf_counter over
 the iterations after warm-up. CUDA: median of torch.cuda.Event timings after warm-up, and the peak
 memory allocated above the inputs.
 
@@ -28,8 +31,10 @@ DEFAULT_SIZES: Tuple[Tuple[int, int, int, int, int], ...] = ((1, 32, 64, 120, 16
 DEFAULT_MODES: Tuple[Tuple[str, int], ...] = (("concat", 1), ("warp", 1), ("correlation", 8))
 
 
-def make_inputs(size: Sequence[int], device, dtype, seed: int = 0, mindepth: float = 0.5):
-    """Features, cameras, a small motion and DPSNet planes (depth mindepth * D / k, k = 0..D-1)."""
+def make_inputs(size: Sequence[int], device, dtype, seed: int = 0, mindepth: float = 0.5,
+                per_pixel: bool = False):
+    """Features, cameras, a small motion and DPSNet planes (depth mindepth * D / k, k = 0..D-1),
+    as (B,D) or, with per_pixel, the same depths for every pixel as (B,D,H,W)."""
     B, C, D, H, W = size
     g = torch.Generator().manual_seed(seed)
     ref = torch.randn(B, C, H, W, generator=g)
@@ -43,19 +48,22 @@ def make_inputs(size: Sequence[int], device, dtype, seed: int = 0, mindepth: flo
     T[:, :3, 3] = torch.tensor([0.1, 0.01, 0.02])
     k = torch.arange(D, dtype=torch.float32)
     depths = (mindepth * D / k).expand(B, D).contiguous()  # k = 0: inf, the plane at infinity
+    if per_pixel:
+        depths = depths[:, :, None, None].expand(B, D, H, W).contiguous()
     return (ref.to(device, dtype), src.to(device, dtype), K.to(device), K.to(device), T.to(device),
             depths.to(device))
 
 
 def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torch.float32,
         warmup: int = 2, iters: int = 5,
-        modes: Sequence[Tuple[str, int]] = DEFAULT_MODES) -> List[Dict]:
+        modes: Sequence[Tuple[str, int]] = DEFAULT_MODES, per_pixel: bool = False) -> List[Dict]:
     """Time kernel and reference; one row per (size, mode, pass), in the format of
-    :func:`_timing.measure` plus ``mode``. ratio = reference / kernel."""
+    :func:`_timing.measure` plus ``mode`` (with "(per-pixel depths)" for per_pixel).
+    ratio = reference / kernel."""
     device = torch.device(device)
     rows = []
     for size in sizes:
-        ref, src, K_ref, K_src, T, depths = make_inputs(size, device, dtype)
+        ref, src, K_ref, K_src, T, depths = make_inputs(size, device, dtype, per_pixel=per_pixel)
         for mode, groups in modes:
             for pass_name in ("fwd", "fwd+bwd"):
                 backward = pass_name == "fwd+bwd"
@@ -77,6 +85,8 @@ def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torc
                                           lambda: step(reference.plane_sweep_volume), device,
                                           warmup, iters)
                 row["mode"] = mode if mode != "correlation" else f"correlation(G={groups})"
+                if per_pixel:
+                    row["mode"] += "(per-pixel depths)"
                 rows.append(row)
                 upstream.clear()
     return rows

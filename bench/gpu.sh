@@ -7,8 +7,13 @@
 #   bench.log      bench/bench_ops.py output                  ops.json    its results
 #   summary.txt    each step's exit status and seconds (also printed last)
 # Switches (environment): GPU_TESTS=0 skips the tests, GPU_BENCH=0 the benchmark, GPU_SANITIZER=1
-# adds the memcheck pass (SANITIZER_K: its pytest -k expression, default cuda); PYTEST_ARGS replaces "-q -x"; BENCH_ARGS are added to bench_ops.py;
-# *_TIMEOUT (seconds) bound the steps so that the call ends inside its limit with its logs.
+# adds compute-sanitizer over the CUDA op tests: memcheck over every op's tests, then racecheck over
+# the tests of the kernels that use shared memory (the consistency loss's block reductions).
+# SANITIZER_K / RACECHECK_K replace their pytest -k expressions (default: the CUDA cases without
+# gradcheck, opcheck and torch.compile, which re-run the same kernels many times); PYTEST_ARGS
+# replaces "-q -x"; BENCH_ARGS are added to bench_ops.py; *_TIMEOUT (seconds) bound the steps so
+# that the call ends inside its limit with its logs. Build + tests + sanitizers fit one 10-minute
+# call (GPU_BENCH=0 GPU_SANITIZER=1), the benchmark a second one (GPU_TESTS=0).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/build/gpu_out}
@@ -75,13 +80,21 @@ if [ "${GPU_SANITIZER:-0}" = 1 ]; then
   SAN=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
   OP_TESTS=$(ls tests/test_plane_sweep_volume*.py tests/test_normalized_slice_sum*.py \
     tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
+  SHARED_MEMORY_TESTS=$(ls tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
+  SAN_K_DEFAULT="cuda and not gradcheck and not opcheck and not compile"
   if [ -n "$SAN" ] && [ -n "$OP_TESTS" ]; then
     # Without the caching allocator every tensor is its own allocation, so memcheck sees accesses
     # past a tensor's end that would otherwise land inside a cached block.
     # shellcheck disable=SC2086
-    step sanitizer "$OUT/sanitizer.log" "${SANITIZER_TIMEOUT:-240}" \
+    step memcheck "$OUT/sanitizer.log" "${SANITIZER_TIMEOUT:-240}" \
       env PYTORCH_NO_CUDA_MEMORY_CACHING=1 "$SAN" --tool memcheck --error-exitcode 1 \
-      --print-limit 20 "$PY" -m pytest -q -x -k "${SANITIZER_K:-cuda}" $OP_TESTS || true
+      --print-limit 20 "$PY" -m pytest -q -x -p no:cacheprovider -k "${SANITIZER_K:-$SAN_K_DEFAULT}" \
+      $OP_TESTS || true
+    # shellcheck disable=SC2086
+    step racecheck "$OUT/sanitizer.log" "${RACECHECK_TIMEOUT:-150}" \
+      "$SAN" --tool racecheck --error-exitcode 1 --print-limit 20 \
+      "$PY" -m pytest -q -x -p no:cacheprovider -k "${RACECHECK_K:-$SAN_K_DEFAULT}" \
+      $SHARED_MEMORY_TESTS || true
   else
     echo "sanitizer skipped: compute-sanitizer '${SAN}', op tests '${OP_TESTS}'" | tee -a "$SUMMARY"
   fi

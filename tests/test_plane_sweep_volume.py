@@ -407,3 +407,69 @@ def test_fresh_seed_matches_reference(device, fresh_seed, mode, groups, per_pixe
     for got, want, like in zip(grads[0], grads[1], (ref, src)):
         want = torch.zeros_like(like) if want is None else want  # warp mode: no grad to ref
         torch.testing.assert_close(got, want, **TOL[torch.float64])
+
+
+@pytest.mark.parametrize("scale", [0.3, 1.0, 3.0], ids=["src_small", "src_same", "src_large"])
+@pytest.mark.parametrize("mode,groups", MODES[:4], ids=MODE_IDS[:4])
+def test_backward_strong_rotation_and_resolution(device, fresh_seed, mode, groups, scale):
+    """The gradient to src against the reference where source and reference resolutions differ
+    (one source pixel receives from many reference pixels, or from a fraction of one) and under
+    rotations of up to ~0.7 rad, where the planes' horizons cross the source image."""
+    H, W = 11, 14
+    Hs, Ws = max(2, round(H * scale)), max(2, round(W * scale))
+    ref, src, K_ref, K_src, T, depths = make_case(fresh_seed, B=3, H=H, W=W, Hs=Hs, Ws=Ws,
+                                                  device=device, dtype=torch.float64)
+    g = torch.Generator().manual_seed(fresh_seed)
+    T = T.clone()
+    T[:, :3, :3] = _rotation(1.4 * (torch.rand(3, 3, generator=g, dtype=torch.float64) - 0.5)).to(device)
+    grads = []
+    for op in (nassd_ext.plane_sweep_volume, reference.plane_sweep_volume):
+        r, s = ref.detach().requires_grad_(), src.detach().requires_grad_()
+        out = op(r, s, K_ref, K_src, T, depths, mode=mode, groups=groups)
+        upstream = torch.randn(out.shape, generator=torch.Generator().manual_seed(fresh_seed),
+                               dtype=out.dtype).to(device)
+        grads.append(torch.autograd.grad(out, s, upstream)[0])
+    torch.testing.assert_close(grads[0], grads[1], **TOL[torch.float64])
+
+
+@pytest.mark.parametrize("mode,groups", [("concat", 1), ("warp", 1), ("correlation", 4)],
+                         ids=["concat", "warp", "corr4"])
+def test_backward_is_bitwise_repeatable(device, mode, groups):
+    """With plane depths (B,D) the backward adds its terms in a fixed order on every device: two
+    backward passes give bitwise equal gradients (also under torch.use_deterministic_algorithms)."""
+    inputs = make_case(11, B=2, C=16, H=30, W=41, Hs=29, Ws=43, D=9, device=device)
+    before = torch.are_deterministic_algorithms_enabled()
+    try:
+        torch.use_deterministic_algorithms(True)
+        grads = []
+        for _ in range(2):
+            ref, src = (t.detach().requires_grad_() for t in inputs[:2])
+            out = nassd_ext.plane_sweep_volume(ref, src, *inputs[2:], mode=mode, groups=groups)
+            upstream = torch.randn(out.shape, generator=torch.Generator().manual_seed(3)).to(device)
+            grads.append(torch.autograd.grad(out, (ref, src), upstream))
+    finally:
+        torch.use_deterministic_algorithms(before)
+    for first, second in zip(*grads):
+        assert torch.equal(first, second)
+
+
+def test_per_pixel_backward_follows_deterministic_setting(device):
+    """Per-pixel depths: the CPU backward is deterministic (bitwise repeatable); the CUDA one adds
+    with atomics, so torch.use_deterministic_algorithms(True) makes it raise."""
+    inputs = make_case(12, per_pixel=True, device=device)
+    before = torch.are_deterministic_algorithms_enabled()
+    try:
+        torch.use_deterministic_algorithms(True)
+        grads = []
+        for _ in range(2):
+            ref, src = (t.detach().requires_grad_() for t in inputs[:2])
+            out = nassd_ext.plane_sweep_volume(ref, src, *inputs[2:], mode="concat")
+            if device.type == "cuda":
+                with pytest.raises(RuntimeError, match="per-pixel depths"):
+                    out.sum().backward()
+                return
+            grads.append(torch.autograd.grad(out.sum(), (ref, src)))
+    finally:
+        torch.use_deterministic_algorithms(before)
+    for first, second in zip(*grads):
+        assert torch.equal(first, second)

@@ -1,12 +1,21 @@
 // CUDA kernels of nassd::plane_sweep_volume (DESIGN §3.1) and of its backward op.
 //
+// Every kernel builds the projection of its sample from K_ref, K_src and src_T_ref itself
+// (projection_of: a few dozen flops per thread), so a call is one launch per pass with no ATen
+// work for the cameras.
 // Forward: one thread per reference pixel and group of kPlanes consecutive planes. It projects the
 // pixel once per plane (q = M (u,v,1) + w m, see plane_sweep_projection), keeps the bilinear taps in
 // registers and streams all channels, so the threads of a warp write consecutive pixels of the
-// volume; the ref channel read for the concat half (or the correlation) serves kPlanes planes.
-// Backward: the gradient to ref is a per-thread reduction over the planes (no atomics); the gradient
-// to src is the bilinear scatter of the warped channels' gradient, with atomics into an opmath
-// buffer (float32 for half/bfloat16/float32, float64 for float64).
+// volume. The ref half of concat is a broadcast copy of its own, in 16-byte stores where the
+// rows allow.
+// Backward: the gradient to ref is a per-thread reduction over the planes (no atomics). The
+// gradient to src, for plane depths (B,D), is a gather: one thread per source pixel and group of
+// kChannels channels walks the planes, maps the 2x2-pixel square of source positions whose taps
+// include its pixel back through the inverse homography of the plane, and re-projects the
+// reference pixels in that box with the forward's own arithmetic, adding weight * gradient of the
+// samples that tap it. No atomics, a fixed order: the result is bitwise repeatable. Per-pixel
+// hypotheses (B,D,H,W) have no homography per plane; there the gradient is a bilinear scatter with
+// atomics into an opmath buffer (not deterministic; torch.use_deterministic_algorithms refuses it).
 #include "ops/plane_sweep_volume.h"
 
 #include <ATen/Dispatch.h>
@@ -15,6 +24,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <cstdint>
 #include <limits>
 #include <tuple>
 
@@ -28,8 +38,9 @@ using cuda::global_thread;
 using cuda::grid_stride;
 using cuda::kThreads;
 
-constexpr int kPlanes = 4;    // planes per thread in the forward and the scatter to src
-constexpr int kChannels = 8;  // channels per thread in the correlation gradient to ref
+constexpr int kPlanes = 4;          // planes per thread in the forward and the scatter to src
+constexpr int kChannels = 8;        // channels per thread in the correlation gradient to ref
+constexpr int kGatherChannels = 16;  // channels per thread in the gather of the gradient to src
 
 // Blocks per multiprocessor the projecting kernels are compiled for (a register cap): 4 (64
 // registers, half of the multiprocessor's threads resident) for float32 opmath; 3 for the
@@ -87,6 +98,43 @@ __device__ __forceinline__ Taps<acc_t> project(const acc_t* __restrict__ P, acc_
   return t;
 }
 
+// The cameras of a call in opmath, contiguous: K_ref and K_src (B,3,3), src_T_ref (B,pose_rows,4).
+template <typename acc_t>
+struct Cameras {
+  const acc_t* __restrict__ K_ref;
+  const acc_t* __restrict__ K_src;
+  const acc_t* __restrict__ pose;
+  int pose_rows;
+};
+
+// Row b of plane_sweep_projection, built in the kernel: M = K_src R K_ref^-1 (row-major 3x3) in
+// P[0..8], m = K_src t in P[9..11]. K_ref^-1 is taken in closed form for
+// K = [[fx,0,cx],[0,fy,cy],[0,0,1]] (DESIGN §2): R K_ref^-1 has the columns R_0 / fx, R_1 / fy and
+// R_2 - R_0 cx / fx - R_1 cy / fy.
+template <typename acc_t>
+__device__ __forceinline__ void projection_of(const Cameras<acc_t>& cam, int64_t b, acc_t (&P)[12]) {
+  const acc_t* Kr = cam.K_ref + 9 * b;
+  const acc_t* Ks = cam.K_src + 9 * b;
+  const acc_t* T = cam.pose + int64_t{4} * cam.pose_rows * b;
+  const acc_t fx = Kr[0], fy = Kr[4], cx = Kr[2], cy = Kr[5];
+  acc_t A[9];  // R K_ref^-1
+#pragma unroll
+  for (int r = 0; r < 3; ++r) {
+    const acc_t a0 = T[4 * r] / fx, a1 = T[4 * r + 1] / fy;
+    A[3 * r] = a0;
+    A[3 * r + 1] = a1;
+    A[3 * r + 2] = T[4 * r + 2] - a0 * cx - a1 * cy;
+  }
+#pragma unroll
+  for (int r = 0; r < 3; ++r) {
+#pragma unroll
+    for (int c = 0; c < 3; ++c) {
+      P[3 * r + c] = Ks[3 * r] * A[c] + Ks[3 * r + 1] * A[3 + c] + Ks[3 * r + 2] * A[6 + c];
+    }
+    P[9 + r] = Ks[3 * r] * T[3] + Ks[3 * r + 1] * T[7] + Ks[3 * r + 2] * T[11];
+  }
+}
+
 // Bilinear sample of one source channel plane; taps outside the image are skipped (not multiplied),
 // as grid_sample does with zero padding.
 template <typename scalar_t, typename acc_t>
@@ -107,15 +155,14 @@ __device__ __forceinline__ acc_t hypothesis(const acc_t* __restrict__ depths, bo
   return per_pixel ? depths[(b * D + d) * HW + hw] : depths[b * D + d];
 }
 
-// The taps of planes d0 .. d0+kPlanes-1 of pixel hw (planes past D get none).
+// The taps of planes d0 .. d0+kPlanes-1 of pixel hw (planes past D get none); P is row b of the
+// projection.
 template <typename acc_t>
-__device__ __forceinline__ void project_planes(Taps<acc_t> (&taps)[kPlanes],
-                                               const acc_t* __restrict__ proj,
+__device__ __forceinline__ void project_planes(Taps<acc_t> (&taps)[kPlanes], const acc_t (&P)[12],
                                                const acc_t* __restrict__ depths, bool per_pixel,
                                                int64_t b, int64_t d0, int64_t D, int64_t hw,
                                                int64_t W, int64_t HW, int Hs, int Ws) {
   const acc_t u = static_cast<acc_t>(hw % W), v = static_cast<acc_t>(hw / W);
-  const acc_t* P = proj + 12 * b;
 #pragma unroll
   for (int k = 0; k < kPlanes; ++k) {
     const int64_t d = d0 + k;
@@ -133,11 +180,12 @@ struct Shape {
   bool per_pixel;
 };
 
-// out (B, Cout, D, H, W): concat Cout = 2C ([ref; warped]), warp Cout = C, correlation Cout = G.
+// out (B, Cout, D, H, W): concat Cout = 2C ([ref; warped], this kernel writes the warped half and
+// broadcast_ref_kernel the ref half), warp Cout = C, correlation Cout = G.
 template <typename scalar_t, typename acc_t, int kMode>
 __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
     plane_sweep_forward_kernel(const scalar_t* __restrict__ ref, const scalar_t* __restrict__ src,
-                               const acc_t* __restrict__ proj, const acc_t* __restrict__ depths,
+                               Cameras<acc_t> cam, const acc_t* __restrict__ depths,
                                scalar_t* __restrict__ out, Shape s) {
   const int64_t HW = s.H * s.W, HWs = int64_t{s.Hs} * s.Ws;
   const int64_t chunks = (s.D + kPlanes - 1) / kPlanes;
@@ -147,8 +195,10 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
     const int64_t hw = i % HW, chunk = (i / HW) % chunks, b = i / (HW * chunks);
     const int64_t d0 = chunk * kPlanes;
     const int planes = static_cast<int>(s.D - d0 < kPlanes ? s.D - d0 : kPlanes);
+    acc_t P[12];
+    projection_of(cam, b, P);
     Taps<acc_t> taps[kPlanes];
-    project_planes(taps, proj, depths, s.per_pixel, b, d0, s.D, hw, s.W, HW, s.Hs, s.Ws);
+    project_planes(taps, P, depths, s.per_pixel, b, d0, s.D, hw, s.W, HW, s.Hs, s.Ws);
     const scalar_t* ref_c = ref + b * s.C * HW + hw;
     const scalar_t* src_c = src + b * s.C * HWs;
     if (kMode == kCorrelation) {
@@ -168,24 +218,151 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
         }
       }
     } else {
+      // concat: the warped half starts at channel C.
       const int64_t out_channels = kMode == kConcat ? 2 * s.C : s.C;
-      scalar_t* out_c = out + (b * out_channels * s.D + d0) * HW + hw;
-      if (kMode == kConcat) {
-        // The ref half: each ref value read once and written to this thread's planes.
-        for (int64_t c = 0; c < s.C; ++c, out_c += channel_stride) {
-          const scalar_t r = ref_c[c * HW];
-#pragma unroll
-          for (int k = 0; k < kPlanes; ++k) {
-            if (k < planes) out_c[k * HW] = r;
-          }
-        }
-      }
+      scalar_t* out_c = out + (b * out_channels * s.D + d0) * HW + hw +
+                        (kMode == kConcat ? s.C * channel_stride : 0);
       for (int64_t c = 0; c < s.C; ++c, out_c += channel_stride, src_c += HWs) {
 #pragma unroll
         for (int k = 0; k < kPlanes; ++k) {
           if (k < planes) out_c[k * HW] = static_cast<scalar_t>(sample<scalar_t, acc_t>(taps[k], src_c));
         }
       }
+    }
+  }
+}
+
+// The ref half of concat, out[b, c, d, :] = ref[b, c, :] for c < C, copied in units of unit_t
+// (16 bytes where a channel row of H*W values and both pointers allow). `row` is the units per
+// channel row; one thread per unit of the output's ref half.
+template <typename unit_t>
+__global__ void __launch_bounds__(kThreads)
+    broadcast_ref_kernel(const unit_t* __restrict__ ref, unit_t* __restrict__ out, int64_t C,
+                         int64_t D, int64_t row, int64_t n) {
+  for (int64_t i = global_thread(); i < n; i += grid_stride()) {
+    const int64_t r = i % row, out_row = i / row;  // out_row = (b C + c) D + d
+    const int64_t d = out_row % D, bc = out_row / D, b = bc / C;
+    out[((bc + b * C) * D + d) * row + r] = ref[bc * row + r];
+  }
+}
+
+// Reference pixels (inclusive rows v0..v1, columns u0..u1; empty when u0 > u1) whose sample at
+// inverse depth w can tap source pixel (xs, ys): the samples in [xs-1, xs+1) x [ys-1, ys+1).
+// With H = M + w m e3^T (q = H (u,v,1)), a sample (x, y) in front of the source camera comes from
+// H^-1 (x, y, 1) / h2 with h2 = (H^-1 (x, y, 1))_2 > 0 (h2 = 1 / q2). When h2 > 0 at the four
+// corners of the square it is positive on all of it and the preimage is the convex quadrilateral
+// of the corners' images: their bounding box, widened by half a pixel against rounding (a sample
+// missed by rounding lies on the square's border, where its weight is 0). When h2 <= 0 at all
+// four nothing lands there; otherwise (the square straddles the plane's horizon) and for a
+// singular or non-finite H the whole image is searched. The caller re-projects every candidate,
+// so the box only has to contain the true preimage.
+struct Box {
+  int u0, u1, v0, v1;
+};
+
+template <typename acc_t>
+__device__ __forceinline__ Box reference_box(const acc_t (&P)[12], acc_t w, int xs, int ys, int H,
+                                             int W) {
+  const Box whole{0, W - 1, 0, H - 1}, none{0, -1, 0, -1};
+  const acc_t h0 = P[0], h1 = P[1], h2 = P[2] + w * P[9];
+  const acc_t h3 = P[3], h4 = P[4], h5 = P[5] + w * P[10];
+  const acc_t h6 = P[6], h7 = P[7], h8 = P[8] + w * P[11];
+  // adj(H) = det(H) H^-1, row-major.
+  const acc_t a00 = h4 * h8 - h5 * h7, a01 = h2 * h7 - h1 * h8, a02 = h1 * h5 - h2 * h4;
+  const acc_t a10 = h5 * h6 - h3 * h8, a11 = h0 * h8 - h2 * h6, a12 = h2 * h3 - h0 * h5;
+  const acc_t a20 = h3 * h7 - h4 * h6, a21 = h1 * h6 - h0 * h7, a22 = h0 * h4 - h1 * h3;
+  const acc_t det = h0 * a00 + h1 * a10 + h2 * a20;
+  if (!(::isfinite(det)) || det == acc_t(0)) return whole;
+  const acc_t sign = det > acc_t(0) ? acc_t(1) : acc_t(-1);  // sign of h2 = e2 / det
+  acc_t umin = acc_t(0), umax = acc_t(0), vmin = acc_t(0), vmax = acc_t(0);
+  int positive = 0;
+#pragma unroll
+  for (int corner = 0; corner < 4; ++corner) {
+    const acc_t x = static_cast<acc_t>(xs + (corner & 1 ? 1 : -1));
+    const acc_t y = static_cast<acc_t>(ys + (corner & 2 ? 1 : -1));
+    const acc_t e0 = a00 * x + a01 * y + a02, e1 = a10 * x + a11 * y + a12;
+    const acc_t e2 = a20 * x + a21 * y + a22;
+    if (!(::isfinite(e0) && ::isfinite(e1) && ::isfinite(e2))) return whole;
+    if (!(sign * e2 > acc_t(0))) continue;
+    const acc_t u = e0 / e2, v = e1 / e2;
+    umin = positive ? ::fmin(umin, u) : u;
+    umax = positive ? ::fmax(umax, u) : u;
+    vmin = positive ? ::fmin(vmin, v) : v;
+    vmax = positive ? ::fmax(vmax, v) : v;
+    ++positive;
+  }
+  if (positive == 0) return none;
+  if (positive < 4) return whole;
+  // Clamped in floating point before the conversion to int (the images of far corners are huge).
+  const acc_t lo_u = ::ceil(::fmax(umin - acc_t(0.5), acc_t(0)));
+  const acc_t hi_u = ::floor(::fmin(umax + acc_t(0.5), static_cast<acc_t>(W - 1)));
+  const acc_t lo_v = ::ceil(::fmax(vmin - acc_t(0.5), acc_t(0)));
+  const acc_t hi_v = ::floor(::fmin(vmax + acc_t(0.5), static_cast<acc_t>(H - 1)));
+  if (!(lo_u <= hi_u && lo_v <= hi_v)) return none;
+  return Box{static_cast<int>(lo_u), static_cast<int>(hi_u), static_cast<int>(lo_v),
+             static_cast<int>(hi_v)};
+}
+
+// Gradient to src for plane depths (B,D), in gather form: grad_src[b,c,s] = sum over planes d and
+// reference pixels p whose sample taps s of tap weight * gradient of warped[b,c,d,p] (concat
+// grad[b,C+c,d,p], warp grad[b,c,d,p], correlation grad[b,g(c),d,p] * ref[b,c,p] / (C/G)).
+// One thread per (b, kGatherChannels channels, source pixel); the taps come from the forward's own
+// project(), so the terms are the scatter's, added in a fixed order.
+template <typename scalar_t, typename acc_t, int kMode>
+__global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kCorrelation>)
+    src_grad_gather_kernel(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ ref,
+                           Cameras<acc_t> cam, const acc_t* __restrict__ depths,
+                           scalar_t* __restrict__ grad_src, Shape s) {
+  const int64_t HW = s.H * s.W, HWs = int64_t{s.Hs} * s.Ws;
+  const int64_t chunks = (s.C + kGatherChannels - 1) / kGatherChannels;
+  const int64_t n = s.B * chunks * HWs;
+  const int64_t grad_channels = kMode == kConcat ? 2 * s.C : kMode == kWarp ? s.C : s.groups;
+  const int64_t cpg = kMode == kCorrelation ? s.C / s.groups : 1;
+  for (int64_t i = global_thread(); i < n; i += grid_stride()) {
+    const int64_t hws = i % HWs, chunk = (i / HWs) % chunks, b = i / (HWs * chunks);
+    const int64_t c0 = chunk * kGatherChannels;
+    const int xs = static_cast<int>(hws % s.Ws), ys = static_cast<int>(hws / s.Ws);
+    acc_t P[12];
+    projection_of(cam, b, P);
+    const scalar_t* ref_b = ref + b * s.C * HW;
+    acc_t acc[kGatherChannels] = {};
+    for (int64_t d = 0; d < s.D; ++d) {
+      const acc_t w = acc_t(1) / depths[b * s.D + d];
+      const Box box = reference_box(P, w, xs, ys, static_cast<int>(s.H), static_cast<int>(s.W));
+      const scalar_t* grad_d = grad + (b * grad_channels * s.D + d) * HW;
+      for (int v = box.v0; v <= box.v1; ++v) {
+        for (int u = box.u0; u <= box.u1; ++u) {
+          const Taps<acc_t> t = project(P, static_cast<acc_t>(u), static_cast<acc_t>(v), w, s.Hs, s.Ws);
+          acc_t weight = acc_t(0);
+          bool hit = false;
+#pragma unroll
+          for (int k = 0; k < 4; ++k) {
+            if (t.offset[k] == hws) {
+              weight += t.weight[k];
+              hit = true;
+            }
+          }
+          if (!hit) continue;
+          const int64_t p = int64_t{v} * s.W + u;
+#pragma unroll
+          for (int k = 0; k < kGatherChannels; ++k) {
+            const int64_t c = c0 + k;
+            if (c >= s.C) break;
+            if (kMode == kCorrelation) {
+              const acc_t r = static_cast<acc_t>(ref_b[c * HW + p]) / static_cast<acc_t>(cpg);
+              acc[k] += weight * (static_cast<acc_t>(grad_d[(c / cpg) * s.D * HW + p]) * r);
+            } else {
+              const int64_t gc = kMode == kConcat ? s.C + c : c;
+              acc[k] += weight * static_cast<acc_t>(grad_d[gc * s.D * HW + p]);
+            }
+          }
+        }
+      }
+    }
+#pragma unroll
+    for (int k = 0; k < kGatherChannels; ++k) {
+      const int64_t c = c0 + k;
+      if (c < s.C) grad_src[(b * s.C + c) * HWs + hws] = static_cast<scalar_t>(acc[k]);
     }
   }
 }
@@ -211,7 +388,7 @@ __global__ void __launch_bounds__(kThreads)
 template <typename scalar_t, typename acc_t>
 __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kCorrelation>)
     ref_grad_correlation_kernel(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ src,
-                                const acc_t* __restrict__ proj, const acc_t* __restrict__ depths,
+                                Cameras<acc_t> cam, const acc_t* __restrict__ depths,
                                 scalar_t* __restrict__ grad_ref, Shape s) {
   const int64_t HW = s.H * s.W, HWs = int64_t{s.Hs} * s.Ws;
   const int64_t cpg = s.C / s.groups;
@@ -221,7 +398,8 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kCorrelation>)
     const int64_t hw = i % HW, chunk = (i / HW) % chunks, b = i / (HW * chunks);
     const int64_t c0 = chunk * kChannels;
     const acc_t u = static_cast<acc_t>(hw % s.W), v = static_cast<acc_t>(hw / s.W);
-    const acc_t* P = proj + 12 * b;
+    acc_t P[12];
+    projection_of(cam, b, P);
     const scalar_t* src_b = src + b * s.C * HWs;
     const scalar_t* grad_b = grad + b * s.groups * s.D * HW + hw;
     acc_t acc[kChannels] = {};
@@ -245,13 +423,13 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kCorrelation>)
   }
 }
 
-// Bilinear scatter of the gradient of the warped source into grad_src (opmath, zero-initialised).
-// One thread per (b, kPlanes planes, pixel), as in the forward; the gradient of warped[b,c,d] is
+// Per-pixel depths (B,D,H,W): bilinear scatter of the gradient of the warped source into grad_src
+// (opmath, zero-initialised). One thread per (b, kPlanes planes, pixel), as in the forward; the gradient of warped[b,c,d] is
 // concat grad[b,C+c,d], warp grad[b,c,d], correlation grad[b,g(c),d] * ref[b,c] / (C/G).
 template <typename scalar_t, typename acc_t, int kMode>
 __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
     src_grad_scatter_kernel(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ ref,
-                            const acc_t* __restrict__ proj, const acc_t* __restrict__ depths,
+                            Cameras<acc_t> cam, const acc_t* __restrict__ depths,
                             acc_t* __restrict__ grad_src, Shape s) {
   const int64_t HW = s.H * s.W, HWs = int64_t{s.Hs} * s.Ws;
   const int64_t chunks = (s.D + kPlanes - 1) / kPlanes;
@@ -261,8 +439,10 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
     const int64_t hw = i % HW, chunk = (i / HW) % chunks, b = i / (HW * chunks);
     const int64_t d0 = chunk * kPlanes;
     const int planes = static_cast<int>(s.D - d0 < kPlanes ? s.D - d0 : kPlanes);
+    acc_t P[12];
+    projection_of(cam, b, P);
     Taps<acc_t> taps[kPlanes];
-    project_planes(taps, proj, depths, s.per_pixel, b, d0, s.D, hw, s.W, HW, s.Hs, s.Ws);
+    project_planes(taps, P, depths, s.per_pixel, b, d0, s.D, hw, s.W, HW, s.Hs, s.Ws);
     const scalar_t* grad_bd = grad + (b * grad_channels * s.D + d0) * HW + hw;
     acc_t* gsrc_c = grad_src + b * s.C * HWs;
     const int64_t cpg = kMode == kCorrelation ? s.C / s.groups : 1;
@@ -290,11 +470,12 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
 }
 
 struct Prepared {
-  at::Tensor ref, src, proj, depths;
+  at::Tensor ref, src, K_ref, K_src, pose, depths;
   Shape shape;
 };
 
-// The checked, contiguous inputs, the (B,12) projection and the depths in opmath, on the device.
+// The checked, contiguous inputs, with the cameras and depths in opmath (no copy when they already
+// are contiguous opmath tensors: then the call does no ATen work besides its outputs).
 Prepared prepare(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& K_ref,
                  const at::Tensor& K_src, const at::Tensor& src_T_ref, const at::Tensor& depths,
                  int64_t mode, int64_t groups) {
@@ -305,11 +486,19 @@ Prepared prepare(const at::Tensor& ref, const at::Tensor& src, const at::Tensor&
                   src.size(3) <= std::numeric_limits<int>::max() / 2,
               "plane_sweep_volume: a source channel of ", src.size(2), "x", src.size(3),
               " pixels is too large (at most 2^31 - 1 pixels)");
+  TORCH_CHECK(ref.size(2) <= std::numeric_limits<int>::max() / 2 &&
+                  ref.size(3) <= std::numeric_limits<int>::max() / 2,
+              "plane_sweep_volume: a reference image of ", ref.size(2), "x", ref.size(3),
+              " pixels is too large");
   const auto acc_type = at::toOpMathType(ref.scalar_type());
+  // The projection is computed with autocast excluded, as on the CPU (DESIGN §7).
+  c10::impl::ExcludeDispatchKeyGuard no_autocast(c10::autocast_dispatch_keyset);
   Prepared p;
   p.ref = ref.contiguous();
   p.src = src.contiguous();
-  p.proj = plane_sweep_projection(K_ref, K_src, src_T_ref, acc_type);
+  p.K_ref = K_ref.to(acc_type).contiguous();
+  p.K_src = K_src.to(acc_type).contiguous();
+  p.pose = src_T_ref.to(acc_type).contiguous();
   p.depths = depths.to(acc_type).contiguous();
   p.shape = Shape{ref.size(0),
                   ref.size(1),
@@ -323,22 +512,53 @@ Prepared prepare(const at::Tensor& ref, const at::Tensor& src, const at::Tensor&
   return p;
 }
 
+template <typename acc_t>
+Cameras<acc_t> cameras_of(const Prepared& p) {
+  return Cameras<acc_t>{p.K_ref.const_data_ptr<acc_t>(), p.K_src.const_data_ptr<acc_t>(),
+                        p.pose.const_data_ptr<acc_t>(), static_cast<int>(p.pose.size(1))};
+}
+
 int64_t volume_channels(int64_t mode, const Shape& s) {
   return mode == kConcat ? 2 * s.C : mode == kWarp ? s.C : s.groups;
+}
+
+// The ref half of concat: broadcast_ref_kernel in the widest unit (16, 8, 4 or 2 bytes) that
+// divides a channel row and the alignment of both pointers.
+void launch_broadcast_ref(const Prepared& p, at::Tensor& out) {
+  const Shape& s = p.shape;
+  const int64_t row_bytes = s.H * s.W * static_cast<int64_t>(p.ref.element_size());
+  const auto in_addr = reinterpret_cast<std::uintptr_t>(p.ref.const_data_ptr());
+  const auto out_addr = reinterpret_cast<std::uintptr_t>(out.mutable_data_ptr());
+  int64_t unit = 16;
+  while (unit > 2 && (row_bytes % unit != 0 || in_addr % unit != 0 || out_addr % unit != 0)) unit /= 2;
+  const int64_t row = row_bytes / unit, n = s.B * s.C * s.D * row;
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  const unsigned int blocks = blocks_for(n);
+  const auto launch = [&](auto unit_value) {
+    using unit_t = decltype(unit_value);
+    broadcast_ref_kernel<unit_t><<<blocks, kThreads, 0, stream>>>(
+        static_cast<const unit_t*>(p.ref.const_data_ptr()), static_cast<unit_t*>(out.mutable_data_ptr()),
+        s.C, s.D, row, n);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (unit == 16) launch(uint4{});
+  else if (unit == 8) launch(uint2{});
+  else if (unit == 4) launch(uint32_t{});
+  else launch(uint16_t{});
 }
 
 template <int kMode>
 void launch_forward(const Prepared& p, at::Tensor& out) {
   const Shape& s = p.shape;
   const int64_t n = s.B * ((s.D + kPlanes - 1) / kPlanes) * s.H * s.W;
+  if (kMode == kConcat) launch_broadcast_ref(p, out);
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::ScalarType::Half, at::ScalarType::BFloat16, p.ref.scalar_type(), "plane_sweep_volume_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
         plane_sweep_forward_kernel<scalar_t, acc_t, kMode><<<blocks_for(n), kThreads, 0, stream>>>(
-            p.ref.const_data_ptr<scalar_t>(), p.src.const_data_ptr<scalar_t>(),
-            p.proj.const_data_ptr<acc_t>(), p.depths.const_data_ptr<acc_t>(),
-            out.mutable_data_ptr<scalar_t>(), s);
+            p.ref.const_data_ptr<scalar_t>(), p.src.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
+            p.depths.const_data_ptr<acc_t>(), out.mutable_data_ptr<scalar_t>(), s);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
 }
@@ -359,21 +579,43 @@ at::Tensor plane_sweep_volume_cuda(const at::Tensor& ref, const at::Tensor& src,
   return out;
 }
 
+// The gradient to src: the gather for plane depths (deterministic), the scatter with atomics for
+// per-pixel depths.
 template <int kMode>
-void launch_scatter(const Prepared& p, const at::Tensor& grad, at::Tensor& grad_src_acc) {
+at::Tensor src_gradient(const Prepared& p, const at::Tensor& grad) {
   const Shape& s = p.shape;
-  const int64_t n = s.B * ((s.D + kPlanes - 1) / kPlanes) * s.H * s.W;
   auto stream = c10::cuda::getCurrentCUDAStream();
+  if (!s.per_pixel) {
+    auto grad_src = at::empty_like(p.src);
+    const int64_t n = s.B * ((s.C + kGatherChannels - 1) / kGatherChannels) * s.Hs * s.Ws;
+    AT_DISPATCH_FLOATING_TYPES_AND2(
+        at::ScalarType::Half, at::ScalarType::BFloat16, p.ref.scalar_type(),
+        "plane_sweep_volume_backward_cuda", [&] {
+          using acc_t = at::opmath_type<scalar_t>;
+          src_grad_gather_kernel<scalar_t, acc_t, kMode><<<blocks_for(n), kThreads, 0, stream>>>(
+              grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
+              p.depths.const_data_ptr<acc_t>(), grad_src.mutable_data_ptr<scalar_t>(), s);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        });
+    return grad_src;
+  }
+  at::globalContext().alertNotDeterministic(
+      "plane_sweep_volume backward on CUDA with per-pixel depths (B,D,H,W) (plane depths (B,D) "
+      "have a deterministic backward)");
+  // Atomics need a zero-initialised buffer in opmath; float32 and float64 scatter into the result.
+  auto grad_src_acc = at::zeros(p.src.sizes(), p.src.options().dtype(at::toOpMathType(p.src.scalar_type())));
+  const int64_t n = s.B * ((s.D + kPlanes - 1) / kPlanes) * s.H * s.W;
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::ScalarType::Half, at::ScalarType::BFloat16, p.ref.scalar_type(),
       "plane_sweep_volume_backward_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
         src_grad_scatter_kernel<scalar_t, acc_t, kMode><<<blocks_for(n), kThreads, 0, stream>>>(
-            grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(),
-            p.proj.const_data_ptr<acc_t>(), p.depths.const_data_ptr<acc_t>(),
-            grad_src_acc.mutable_data_ptr<acc_t>(), s);
+            grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
+            p.depths.const_data_ptr<acc_t>(), grad_src_acc.mutable_data_ptr<acc_t>(), s);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
+  return grad_src_acc.scalar_type() == p.src.scalar_type() ? grad_src_acc
+                                                           : grad_src_acc.to(p.src.scalar_type());
 }
 
 std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cuda(
@@ -393,15 +635,14 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cuda(
   TORCH_CHECK(grad_in.device() == ref.device(), "plane_sweep_volume backward: grad is on ",
               grad_in.device(), " but ref is on ", ref.device());
   const auto grad = grad_in.contiguous();
-  const auto acc_type = at::toOpMathType(ref.scalar_type());
-  auto grad_ref = mode == kWarp || grad.numel() == 0 ? at::zeros_like(p.ref) : at::empty_like(p.ref);
-  // Atomics need a zero-initialised buffer in opmath; float32 and float64 scatter into the result.
-  auto grad_src_acc = at::zeros(p.src.sizes(), p.src.options().dtype(acc_type));
-  if (grad.numel() == 0 || p.ref.numel() == 0) return {grad_ref, grad_src_acc.to(src.scalar_type())};
+  // Nothing reaches src (or ref) from an empty volume: zero gradients.
+  if (grad.numel() == 0 || p.ref.numel() == 0) return {at::zeros_like(p.ref), at::zeros_like(p.src)};
 
   auto stream = c10::cuda::getCurrentCUDAStream();
   const int64_t HW = s.H * s.W;
+  at::Tensor grad_ref, grad_src;
   if (mode == kConcat) {
+    grad_ref = at::empty_like(p.ref);
     AT_DISPATCH_FLOATING_TYPES_AND2(
         at::ScalarType::Half, at::ScalarType::BFloat16, ref.scalar_type(),
         "plane_sweep_volume_backward_cuda", [&] {
@@ -410,25 +651,24 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cuda(
               grad.const_data_ptr<scalar_t>(), grad_ref.mutable_data_ptr<scalar_t>(), s);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
-    launch_scatter<kConcat>(p, grad, grad_src_acc);
+    grad_src = src_gradient<kConcat>(p, grad);
   } else if (mode == kWarp) {
-    launch_scatter<kWarp>(p, grad, grad_src_acc);
+    grad_ref = at::zeros_like(p.ref);
+    grad_src = src_gradient<kWarp>(p, grad);
   } else {
+    grad_ref = at::empty_like(p.ref);
     const int64_t n = s.B * ((s.C + kChannels - 1) / kChannels) * HW;
     AT_DISPATCH_FLOATING_TYPES_AND2(
         at::ScalarType::Half, at::ScalarType::BFloat16, ref.scalar_type(),
         "plane_sweep_volume_backward_cuda", [&] {
           using acc_t = at::opmath_type<scalar_t>;
           ref_grad_correlation_kernel<scalar_t, acc_t><<<blocks_for(n), kThreads, 0, stream>>>(
-              grad.const_data_ptr<scalar_t>(), p.src.const_data_ptr<scalar_t>(),
-              p.proj.const_data_ptr<acc_t>(), p.depths.const_data_ptr<acc_t>(),
-              grad_ref.mutable_data_ptr<scalar_t>(), s);
+              grad.const_data_ptr<scalar_t>(), p.src.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
+              p.depths.const_data_ptr<acc_t>(), grad_ref.mutable_data_ptr<scalar_t>(), s);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
-    launch_scatter<kCorrelation>(p, grad, grad_src_acc);
+    grad_src = src_gradient<kCorrelation>(p, grad);
   }
-  auto grad_src = grad_src_acc.scalar_type() == src.scalar_type() ? grad_src_acc
-                                                                    : grad_src_acc.to(src.scalar_type());
   return {grad_ref, grad_src};
 }
 
