@@ -1,6 +1,7 @@
 """Where the time of one op call goes on a GPU: the CUDA kernels it launches, by device time.
 
-    python bench/profile_ops.py            # plane sweep (concat, correlation) and the consistency loss
+    python bench/profile_ops.py   # plane sweep (concat, correlation; plane and per-pixel depths),
+                                  # the consistency loss and the normalised slice sum
 
 Prints torch.profiler's table of device time per kernel for forward and forward+backward, so a
 benchmark's wall time can be split into kernel time and launch/host overhead.
@@ -44,11 +45,22 @@ def main() -> None:
             ref, src, K_ref, K_src, T, depths, mode, groups))
         show(f"plane_sweep_volume {mode} fwd+bwd", lambda: torch.autograd.backward(
             nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, mode, groups), grad))
+    # Per-pixel depths: the backward to src is the scatter with atomics (plane depths: the gather).
+    ref, src, K_ref, K_src, T, depths = bench_plane_sweep_volume.make_inputs(
+        (4, 32, 64, 120, 160), device, torch.float32, per_pixel=True)
+    r, s = ref.detach().requires_grad_(), src.detach().requires_grad_()
+    grad = torch.randn_like(nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, "concat"))
+    show("plane_sweep_volume concat fwd+bwd, per-pixel depths", lambda: torch.autograd.backward(
+        nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, "concat"), grad))
     depth, normal, K, mask = bench_depth_normal_consistency.make_inputs((4, 480, 640), device,
                                                                         torch.float32)
     d, n = depth.detach().requires_grad_(), normal.detach().requires_grad_()
     show("depth_normal_consistency fwd+bwd",
          lambda: nassd_ext.depth_normal_consistency(d, n, K, mask).backward())
+    x = torch.randn(4, 8, 3, 480, 640, device=device, requires_grad=True)
+    g = torch.randn(4, 3, 480, 640, device=device)
+    show("normalized_slice_sum fwd+bwd",
+         lambda: torch.autograd.backward(nassd_ext.normalized_slice_sum(x), g))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
 """Fake (meta) kernels and autograd formulas of the nassd ops, registered from Python.
 
-The forward and backward kernels are C++/CUDA dispatcher ops; here each forward op is tied to its
-backward op (``torch.library.register_autograd``) and every op gets a fake kernel so that
-``torch.compile`` and ``torch.library.opcheck`` can trace it without running it.
+The forward and backward kernels are C++/CUDA dispatcher ops; here plane_sweep_volume and
+slice_net are tied to their backward ops (``torch.library.register_autograd``), while
+normalized_slice_sum and depth_normal_consistency have their autograd kernels in C++ (no Python in
+their backward). Every op gets a fake kernel so that ``torch.compile`` and
+``torch.library.opcheck`` can trace it without running it.
 """
 from __future__ import annotations
 
@@ -49,21 +51,9 @@ def _(x, eps=1e-12):
 
 @torch.library.register_fake("nassd::_normalized_slice_sum_backward")
 def _(grad, x, eps):
-    return torch.empty_like(x)
-
-
-def _nss_setup(ctx, inputs, output):
-    ctx.save_for_backward(inputs[0])
-    ctx.eps = inputs[1]
-
-
-def _nss_backward(ctx, grad):
-    (x,) = ctx.saved_tensors
-    return _ops._normalized_slice_sum_backward(grad.contiguous(), x, ctx.eps), None
-
-
-torch.library.register_autograd("nassd::normalized_slice_sum", _nss_backward,
-                                setup_context=_nss_setup)
+    # The gradient of every slice is the same: one (B,1,C,H,W) tensor expanded over S.
+    B, S, C, H, W = x.shape
+    return x.new_empty((B, 1, C, H, W)).expand(B, S, C, H, W)
 
 
 # --- slice_net -----------------------------------------------------------------------------------
@@ -114,26 +104,16 @@ def _(depth, normal, K, mask=None, beta=1.0, scale=100.0, eps=1e-3, reduction="m
     return depth.new_empty(())
 
 
+@torch.library.register_fake("nassd::_depth_normal_consistency_forward")
+def _(depth, normal, K, mask, beta, scale, eps, reduction):
+    if reduction == "none":
+        B, _, H, W = depth.shape
+        loss = depth.new_empty((B, 2, H, W))
+    else:
+        loss = depth.new_empty(())
+    return loss, depth.new_empty((), dtype=torch.int64)
+
+
 @torch.library.register_fake("nassd::_depth_normal_consistency_backward")
-def _(grad, depth, normal, K, mask, beta, scale, eps, reduction):
+def _(grad, depth, normal, K, mask, count, beta, scale, eps, reduction):
     return torch.empty_like(depth), torch.empty_like(normal)
-
-
-def _consistency_setup(ctx, inputs, output):
-    depth, normal, K, mask, beta, scale, eps, reduction = inputs
-    ctx.has_mask = mask is not None
-    ctx.save_for_backward(depth, normal, K, *([mask] if mask is not None else []))
-    ctx.args = (beta, scale, eps, reduction)
-
-
-def _consistency_backward(ctx, grad):
-    saved = ctx.saved_tensors
-    depth, normal, K = saved[:3]
-    mask = saved[3] if ctx.has_mask else None
-    grad_depth, grad_normal = _ops._depth_normal_consistency_backward(
-        grad.contiguous(), depth, normal, K, mask, *ctx.args)
-    return grad_depth, grad_normal, None, None, None, None, None, None
-
-
-torch.library.register_autograd("nassd::depth_normal_consistency", _consistency_backward,
-                                setup_context=_consistency_setup)

@@ -68,6 +68,10 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
     receive none. K and the pose are checked for finite values when they are CPU tensors (on a
     GPU the check would synchronise every call; a non-finite projection samples zeros there).
 
+    The backward is deterministic (bitwise repeatable) on the CPU, and on CUDA for plane depths
+    (B,D); on CUDA with per-pixel depths (B,D,H,W) it adds with atomics, and raises under
+    ``torch.use_deterministic_algorithms(True)``.
+
     Example:
         >>> vol = plane_sweep_volume(f_ref, f_src, K4, K4, T, depths)  # (B,64,D,H,W) for C=32
     """

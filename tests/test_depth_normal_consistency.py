@@ -185,11 +185,38 @@ class TestDepthNormalConsistency:
         normal.requires_grad_(requires_grad)
         args = (depth, normal, K, m, 1.0, 100.0, 1e-3, reduction)
         torch.library.opcheck(torch.ops.nassd.depth_normal_consistency.default, args)
+        if not requires_grad:
+            torch.library.opcheck(torch.ops.nassd._depth_normal_consistency_forward.default, args)
         grad = torch.ones(2, 2, 5, 6, device=device) if reduction == "none" else \
             torch.tensor(0.5, device=device)
+        count = torch.tensor(8, device=device)
         torch.library.opcheck(torch.ops.nassd._depth_normal_consistency_backward.default,
-                              (grad, depth.detach(), normal.detach(), K, m, 1.0, 100.0, 1e-3,
-                               reduction))
+                              (grad, depth.detach(), normal.detach(), K, m, count, 1.0, 100.0,
+                               1e-3, reduction))
+
+    @pytest.mark.parametrize("reduction", REDUCTIONS)
+    def test_forward_counts_valid_pairs(self, device, reduction, fresh_seed):
+        """The forward's count (saved for the backward of "mean") is the number of valid
+        (pixel, component) pairs: the reference's mean = sum / count."""
+        depth, normal, K, m = make_inputs(2, 9, 14, torch.float64, device, seed=fresh_seed,
+                                          mask="bool")
+        loss, count = torch.ops.nassd._depth_normal_consistency_forward(
+            depth, normal, K, m, 1.0, 100.0, 1e-3, reduction)
+        torch.testing.assert_close(
+            loss, nassd_ext.depth_normal_consistency(depth, normal, K, m, reduction=reduction))
+        assert count.dtype == torch.int64 and count.shape == () and count.device == depth.device
+        if reduction == "none":
+            assert count.item() == 0
+            return
+        total = reference.depth_normal_consistency(depth, normal, K, m, reduction="sum")
+        mean = reference.depth_normal_consistency(depth, normal, K, m, reduction="mean")
+        assert count.item() > 0
+        torch.testing.assert_close(total / count.item(), mean, **TOL[torch.float64])
+
+    def test_autograd_is_registered_in_cpp(self):
+        # A C++ kernel for the Autograd key: the backward runs no Python.
+        assert torch._C._dispatch_has_kernel_for_dispatch_key("nassd::depth_normal_consistency",
+                                                              "Autograd")
 
     def test_compile(self, device):
         depth, normal, K, m = make_inputs(2, 7, 13, torch.float32, device, seed=8, mask="bool")
@@ -331,5 +358,9 @@ class TestDepthNormalConsistency:
             torch.ops.nassd.depth_normal_consistency(depth, normal[:, :2], K)
         with pytest.raises(RuntimeError, match="grad must be"):
             torch.ops.nassd._depth_normal_consistency_backward(
-                torch.ones(2, 2, 5, 5, device=device), depth, normal, K, None, 1.0, 1.0, 1e-3,
-                "none")
+                torch.ones(2, 2, 5, 5, device=device), depth, normal, K, None,
+                torch.tensor(0, device=device), 1.0, 1.0, 1e-3, "none")
+        with pytest.raises(RuntimeError, match="count must be"):
+            torch.ops.nassd._depth_normal_consistency_backward(
+                torch.tensor(1.0, device=device), depth, normal, K, None,
+                torch.tensor(1.5, device=device), 1.0, 1.0, 1e-3, "mean")

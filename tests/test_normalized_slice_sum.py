@@ -82,6 +82,22 @@ class TestNormalizedSliceSum:
         torch.library.opcheck(torch.ops.nassd._normalized_slice_sum_backward.default,
                               (grad, x.detach(), 1e-12))
 
+    def test_backward_writes_one_slice(self, device, fresh_seed):
+        # Every slice has the same gradient: the backward op writes (B,1,C,H,W) once and returns
+        # it expanded over S, equal to the reference's gradient.
+        x = make_x((2, 6, 3, 5, 7), torch.float64, device, seed=fresh_seed)
+        grad = make_x((2, 3, 5, 7), torch.float64, device, seed=fresh_seed + 1)
+        got = torch.ops.nassd._normalized_slice_sum_backward(grad, x, 1e-12)
+        assert got.shape == x.shape and got.stride(1) == 0
+        xr = x.clone().requires_grad_(True)
+        (expected,) = torch.autograd.grad(reference.normalized_slice_sum(xr), xr, grad)
+        torch.testing.assert_close(got, expected, **TOL[torch.float64])
+
+    def test_autograd_is_registered_in_cpp(self):
+        # A C++ kernel for the Autograd key: the backward runs no Python.
+        assert torch._C._dispatch_has_kernel_for_dispatch_key("nassd::normalized_slice_sum",
+                                                              "Autograd")
+
     def test_compile(self, device):
         x = make_x((2, 3, 3, 4, 5), torch.float32, device, seed=10).requires_grad_(True)
         compiled = torch.compile(nassd_ext.normalized_slice_sum, fullgraph=True, backend="aot_eager")

@@ -1,6 +1,7 @@
 // CPU kernels of nassd::depth_normal_consistency, the paper's L_c (eq. 3-4, DESIGN §3.3), and of
 // its backward op. The forward is one pass over the rows; the reductions are per-row partial sums
-// added up serially afterwards, so the result does not depend on the number of threads. The
+// added up serially afterwards, so the result does not depend on the number of threads, and the
+// count of valid (pixel, component) pairs comes out with the loss (saved for backward). The
 // backward is a gather: pass 1 writes the loss derivative of every (pixel, component) into a
 // zero-bordered buffer, pass 2 reads the 3x3 neighbourhood of each pixel from it. No atomics.
 #include "ops/depth_normal_consistency.h"
@@ -13,6 +14,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <tuple>
 #include <vector>
 
 namespace nassd {
@@ -136,17 +138,19 @@ Sample<scalar_t, T> sample(const Inputs& in, int64_t b, double scale, double eps
 
 int64_t row_grain(int64_t W) { return std::max<int64_t>(1, 8192 / std::max<int64_t>(W, 1)); }
 
-at::Tensor depth_normal_consistency_cpu(const at::Tensor& depth_in, const at::Tensor& normal_in,
-                                        const at::Tensor& K_in,
-                                        const c10::optional<at::Tensor>& mask_in, double beta,
-                                        double scale, double eps, c10::string_view reduction_in) {
+// The loss and the number of valid (pixel, component) pairs (0 for reduction "none").
+std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_forward_cpu(
+    const at::Tensor& depth_in, const at::Tensor& normal_in, const at::Tensor& K_in,
+    const c10::optional<at::Tensor>& mask_in, double beta, double scale, double eps,
+    c10::string_view reduction_in) {
   const int64_t reduction = consistency_reduction(reduction_in);
   check_parameters(beta, scale, eps);
   const Inputs in = prepare(depth_in, normal_in, K_in, mask_in);
   const int64_t B = in.B, H = in.H, W = in.W, rows = B * H;
   if (reduction == kReduceNone) {
     at::Tensor out = at::zeros({B, 2, H, W}, in.depth.options());
-    if (out.numel() == 0) return out;
+    const at::Tensor no_count = at::zeros({}, in.depth.options().dtype(at::kLong));
+    if (out.numel() == 0) return {out, no_count};
     AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, in.depth.scalar_type(), "depth_normal_consistency_cpu", [&] {
       using T = at::opmath_type<scalar_t>;
       scalar_t* op = out.mutable_data_ptr<scalar_t>();
@@ -166,7 +170,7 @@ at::Tensor depth_normal_consistency_cpu(const at::Tensor& depth_in, const at::Te
         }
       });
     });
-    return out;
+    return {out, no_count};
   }
   std::vector<double> row_sum(rows, 0.0);
   std::vector<int64_t> row_count(rows, 0);
@@ -198,17 +202,27 @@ at::Tensor depth_normal_consistency_cpu(const at::Tensor& depth_in, const at::Te
   }
   // "mean" averages over the valid (pixel, component) pairs; 0 when there are none.
   if (reduction == kReduceMean) total = count > 0 ? total / static_cast<double>(count) : 0.0;
-  return at::scalar_tensor(total, in.depth.options());
+  return {at::scalar_tensor(total, in.depth.options()),
+          at::scalar_tensor(count, in.depth.options().dtype(at::kLong))};
+}
+
+at::Tensor depth_normal_consistency_cpu(const at::Tensor& depth, const at::Tensor& normal,
+                                        const at::Tensor& K, const c10::optional<at::Tensor>& mask,
+                                        double beta, double scale, double eps,
+                                        c10::string_view reduction) {
+  return std::get<0>(
+      depth_normal_consistency_forward_cpu(depth, normal, K, mask, beta, scale, eps, reduction));
 }
 
 // Gradients, with res_c(q) = dL/d(scale * (est1_c - est2_c))(q) * scale (0 where q does not count):
 //   grad_Z(p) = sum_c sum_{q in 3x3(p)} res_c(q) * (Sobel_c weight of Z(p) in est1_c(q))
 //               - sum_c res_c(p) * d est2_c / dZ (p),
 //   grad_n(p) = - sum_c res_c(p) * d est2_c / dn (p).
+// `count` is the forward's number of valid pairs (the divisor of "mean").
 std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
     const at::Tensor& grad_in, const at::Tensor& depth_in, const at::Tensor& normal_in,
-    const at::Tensor& K_in, const c10::optional<at::Tensor>& mask_in, double beta, double scale,
-    double eps, c10::string_view reduction_in) {
+    const at::Tensor& K_in, const c10::optional<at::Tensor>& mask_in, const at::Tensor& count_in,
+    double beta, double scale, double eps, c10::string_view reduction_in) {
   const int64_t reduction = consistency_reduction(reduction_in);
   check_parameters(beta, scale, eps);
   const Inputs in = prepare(depth_in, normal_in, K_in, mask_in);
@@ -225,6 +239,9 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
                 "_depth_normal_consistency_backward: grad must be a scalar for reduction '",
                 std::string(reduction_in), "', got ", grad_in.sizes());
   }
+  TORCH_CHECK(count_in.numel() == 1 && !at::isFloatingType(count_in.scalar_type()),
+              "_depth_normal_consistency_backward: count must be the forward's integer count of "
+              "valid pairs, got ", count_in.scalar_type(), " of shape ", count_in.sizes());
   at::Tensor grad_depth = at::empty_like(in.depth);
   at::Tensor grad_normal = at::empty_like(in.normal);
   if (grad_depth.numel() == 0) return {grad_depth, grad_normal};
@@ -237,9 +254,8 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
     using T = at::opmath_type<scalar_t>;
     const T beta_t = static_cast<T>(beta), scale_t = static_cast<T>(scale);
     std::vector<T> res(B * 2 * Hp * Wp, T(0));
-    std::vector<int64_t> row_count(rows, 0);
     const scalar_t* gmap = grad_map.defined() ? grad_map.const_data_ptr<scalar_t>() : nullptr;
-    // Pass 1: res_c(q) without the factor of "sum"/"mean", and the count of valid pairs.
+    // Pass 1: res_c(q) without the factor of "sum"/"mean".
     at::parallel_for(0, rows, row_grain(W), [&](int64_t begin, int64_t end) {
       for (int64_t row = begin; row < end; ++row) {
         const int64_t b = row / H, v = row % H;
@@ -248,7 +264,6 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
         T* res_v = res_u + Hp * Wp;
         const scalar_t* g_u = gmap != nullptr ? gmap + (b * 2 * H + v) * W : nullptr;
         const scalar_t* g_v = gmap != nullptr ? g_u + H * W : nullptr;
-        int64_t count = 0;
         for (int64_t u = 0; u < W; ++u) {
           T du, dv;
           if (!s.difference(v, u, du, dv)) continue;
@@ -258,15 +273,12 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
             res_u[u] *= static_cast<T>(g_u[u]);
             res_v[u] *= static_cast<T>(g_v[u]);
           }
-          count += 2;
         }
-        row_count[row] = count;
       }
     });
     double factor = grad_scalar;
     if (reduction == kReduceMean) {
-      int64_t count = 0;
-      for (int64_t row = 0; row < rows; ++row) count += row_count[row];
+      const int64_t count = count_in.item<int64_t>();
       factor = count > 0 ? grad_scalar / static_cast<double>(count) : 0.0;
     }
     const T factor_t = static_cast<T>(factor);
@@ -327,5 +339,6 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cpu(
 
 TORCH_LIBRARY_IMPL(nassd, CPU, m) {
   m.impl("depth_normal_consistency", &nassd::depth_normal_consistency_cpu);
+  m.impl("_depth_normal_consistency_forward", &nassd::depth_normal_consistency_forward_cpu);
   m.impl("_depth_normal_consistency_backward", &nassd::depth_normal_consistency_backward_cpu);
 }

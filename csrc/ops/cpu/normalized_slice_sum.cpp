@@ -79,7 +79,8 @@ at::Tensor normalized_slice_sum_cpu(const at::Tensor& x_in, double eps) {
 
 // With n = |s| and y = s / n: where n >= eps (the clamp passes its gradient, as in autograd),
 // d y / d s applied to g is (g - y (y . g)) / n; below eps the denominator is the constant eps and
-// it is g / eps. The gradient of s is the same for every slice.
+// it is g / eps. The gradient of s is the same for every slice: written once, (B,1,C,H,W), and
+// returned expanded over S.
 at::Tensor normalized_slice_sum_backward_cpu(const at::Tensor& grad_in, const at::Tensor& x_in,
                                              double eps) {
   check_x(x_in, eps);
@@ -93,14 +94,14 @@ at::Tensor normalized_slice_sum_backward_cpu(const at::Tensor& grad_in, const at
               "_normalized_slice_sum_backward: grad must be on the device of x, ", x_in.device());
   const at::Tensor x = x_in.contiguous();
   const at::Tensor grad = grad_in.to(x.scalar_type()).contiguous();
-  at::Tensor grad_x = at::empty_like(x);
-  if (grad_x.numel() == 0) return grad_x;
+  at::Tensor grad_s = at::empty({B, 1, C, H, W}, x.options());
+  if (grad_s.numel() == 0 || S == 0) return grad_s.expand({B, S, C, H, W});
   const int64_t tiles = (HW + kTile - 1) / kTile;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "normalized_slice_sum_backward_cpu", [&] {
     using opmath_t = at::opmath_type<scalar_t>;
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
     const scalar_t* gp = grad.const_data_ptr<scalar_t>();
-    scalar_t* gxp = grad_x.mutable_data_ptr<scalar_t>();
+    scalar_t* gsp = grad_s.mutable_data_ptr<scalar_t>();
     const opmath_t eps_t = static_cast<opmath_t>(eps);
     at::parallel_for(0, B * tiles, 1, [&](int64_t begin, int64_t end) {
       std::vector<opmath_t> s(C * kTile), norm(kTile), y_dot_g(kTile);
@@ -120,23 +121,17 @@ at::Tensor normalized_slice_sum_backward_cpu(const at::Tensor& grad_in, const at
           }
         }
         for (int64_t i = 0; i < n; ++i) norm[i] = std::max(norm[i], eps_t);
-        // s becomes g_s, then it is written to every slice.
         for (int64_t c = 0; c < C; ++c) {
+          scalar_t* dst = gsp + (b * C + c) * HW + p0;
           for (int64_t i = 0; i < n; ++i) {
-            opmath_t& si = s[c * kTile + i];
-            si = (static_cast<opmath_t>(g[c * HW + i]) - si * y_dot_g[i]) / norm[i];
-          }
-        }
-        for (int64_t k = 0; k < S; ++k) {
-          for (int64_t c = 0; c < C; ++c) {
-            scalar_t* dst = gxp + ((b * S + k) * C + c) * HW + p0;
-            for (int64_t i = 0; i < n; ++i) dst[i] = static_cast<scalar_t>(s[c * kTile + i]);
+            const opmath_t si = s[c * kTile + i];
+            dst[i] = static_cast<scalar_t>((static_cast<opmath_t>(g[c * HW + i]) - si * y_dot_g[i]) / norm[i]);
           }
         }
       }
     });
   });
-  return grad_x;
+  return grad_s.expand({B, S, C, H, W});
 }
 
 }  // namespace

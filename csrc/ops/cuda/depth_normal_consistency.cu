@@ -1,13 +1,14 @@
 // CUDA kernels of nassd::depth_normal_consistency, the paper's consistency loss L_c (eq. 3-4,
-// DESIGN §3.3), and of its backward op.
+// DESIGN §3.3), and of its forward-with-count and backward ops.
 //
 // Forward: one thread per pixel computes both components of the loss; "none" writes the (B,2,H,W)
 // map, "mean" and "sum" reduce per block (sum and count of valid pixels) into per-block partials
-// that one small kernel adds up in a fixed order (deterministic) and turns into the result on the
-// device. Backward in gather form, no atomics: pass 1 (one thread per pixel) writes the upstream
-// weight r_c = valid * g_c * scale * huber'(scale (est1_c - est2_c)) of both components and the
-// pixel's own est2 term of grad_Z to a buffer, and grad_normal; pass 2 (one thread per pixel)
-// gathers the Sobel terms of the 3x3 neighbours' r into grad_Z.
+// that one small kernel adds up in a fixed order (deterministic) and turns into the result and the
+// count of valid pairs on the device; the count is saved for the backward of "mean".
+// Backward in gather form, one kernel, no atomics and no buffer in global memory: a block computes
+// the upstream weights r_c = valid * g_c * scale * huber'(scale (est1_c - est2_c)) of a tile of
+// pixels and its one-pixel halo into shared memory, then each thread gathers its 3x3 neighbours'
+// r into grad_Z and writes grad_normal.
 #include "ops/depth_normal_consistency.h"
 
 #include <ATen/Dispatch.h>
@@ -186,13 +187,13 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
-// One block: adds the partials in a fixed order, stores (sum, count of valid pixels) in stats and,
-// when result is not null, the reduced loss: sum, or for the mean sum / (2 count) (0 when none).
+// One block: adds the partials in a fixed order and stores the number of valid (pixel, component)
+// pairs, 2 per valid pixel, and the reduced loss: sum, or for the mean sum / pairs (0 when none).
 template <typename scalar_t, typename acc_t>
 __global__ void __launch_bounds__(kThreads)
     consistency_total_kernel(const acc_t* __restrict__ partial_sum,
                              const int64_t* __restrict__ partial_count, int64_t partials,
-                             acc_t* __restrict__ stats, scalar_t* __restrict__ result, bool mean) {
+                             int64_t* __restrict__ pairs_out, scalar_t* __restrict__ result, bool mean) {
   acc_t sum = acc_t(0);
   int64_t count = 0;
   for (int64_t i = threadIdx.x; i < partials; i += blockDim.x) {
@@ -201,88 +202,101 @@ __global__ void __launch_bounds__(kThreads)
   }
   block_sum(sum, count);
   if (threadIdx.x == 0) {
-    stats[0] = sum;
-    stats[1] = static_cast<acc_t>(count);
-    if (result != nullptr) {
-      // Every valid pixel has two (pixel, component) pairs.
-      const acc_t pairs = count > 0 ? static_cast<acc_t>(2 * count) : acc_t(1);
-      result[0] = static_cast<scalar_t>(mean ? sum / pairs : sum);
-    }
+    pairs_out[0] = 2 * count;
+    const acc_t pairs = count > 0 ? static_cast<acc_t>(2 * count) : acc_t(1);
+    result[0] = static_cast<scalar_t>(mean ? sum / pairs : sum);
   }
 }
 
-// Backward pass 1. grad is the (B,2,H,W) map (kMap) or the scalar upstream gradient, divided by the
-// number of valid pairs for the mean (stats[1] holds the valid pixels). Writes r_u, r_v and the
-// pixel's own est2 term of grad_Z, -sum_c r_c d(est2_c)/dZ, to work (B,3,H,W), and
-// grad_normal = -sum_c r_c d(est2_c)/dn.
+// The upstream weights r_c = g_c * scale * huber'(scale (est1_c - est2_c)) of a valid pixel;
+// grad is the (B,2,H,W) map (kMap) or the scalar g_scalar.
+template <typename scalar_t, typename acc_t, bool kMap>
+__device__ __forceinline__ void residuals(const Pixel<acc_t>& px, const scalar_t* __restrict__ grad,
+                                          acc_t g_scalar, int64_t b, int64_t p, int64_t HW,
+                                          const Params<acc_t>& prm, acc_t& r_u, acc_t& r_v) {
+  const acc_t g_u = kMap ? static_cast<acc_t>(grad[(b * 2) * HW + p]) : g_scalar;
+  const acc_t g_v = kMap ? static_cast<acc_t>(grad[(b * 2 + 1) * HW + p]) : g_scalar;
+  r_u = g_u * prm.scale * huber_derivative(px.diff[0], prm.beta);
+  r_v = g_v * prm.scale * huber_derivative(px.diff[1], prm.beta);
+}
+
+// Output tile of the backward: kTileH x kTileW pixels, one per thread.
+constexpr int kTileW = 32, kTileH = kThreads / kTileW;
+
+// Backward, one block per tile of pixels (block-stride over the tiles, so every __syncthreads is
+// reached by the whole block). The block first writes r_u, r_v of the tile and its one-pixel halo
+// to shared memory (zero where not valid or outside the image), then each thread gathers
+//   grad_Z(p) = -sum_c r_c(p) d(est2_c)/dZ + sum_c sum_{q in 3x3 around p} r_c(q) S_c[p - q]
+// (the transpose of the Sobel cross-correlation) and writes grad_normal(p) = -sum_c r_c d(est2_c)/dn.
+// For the mean, grad is divided by the forward's count of valid pairs.
 template <typename scalar_t, typename acc_t, bool kMap>
 __global__ void __launch_bounds__(kThreads)
-    consistency_backward_local_kernel(const scalar_t* __restrict__ grad,
-                                      const acc_t* __restrict__ stats, bool mean,
-                                      const scalar_t* __restrict__ depth,
-                                      const scalar_t* __restrict__ normal,
-                                      const acc_t* __restrict__ K, const bool* __restrict__ mask,
-                                      acc_t* __restrict__ work, scalar_t* __restrict__ grad_normal,
-                                      Shape s, Params<acc_t> prm) {
-  const int64_t HW = s.H * s.W, n = s.B * HW;
+    consistency_backward_kernel(const scalar_t* __restrict__ grad, const int64_t* __restrict__ pairs,
+                                bool mean, const scalar_t* __restrict__ depth,
+                                const scalar_t* __restrict__ normal, const acc_t* __restrict__ K,
+                                const bool* __restrict__ mask, scalar_t* __restrict__ grad_depth,
+                                scalar_t* __restrict__ grad_normal, Shape s, Params<acc_t> prm) {
+  __shared__ acc_t r_tile[2][kTileH + 2][kTileW + 2];
+  const int64_t HW = s.H * s.W;
   acc_t g_scalar = acc_t(0);
   if (!kMap) {
     g_scalar = static_cast<acc_t>(grad[0]);
-    if (mean) g_scalar /= stats[1] > acc_t(0) ? acc_t(2) * stats[1] : acc_t(1);
+    if (mean) g_scalar /= pairs[0] > 0 ? static_cast<acc_t>(pairs[0]) : acc_t(1);
   }
-  for (int64_t i = global_thread(); i < n; i += grid_stride()) {
-    const int64_t b = i / HW, p = i % HW;
-    const Pixel<acc_t> px = pixel_terms(depth, normal, K, mask, b, p / s.W, p % s.W, s, prm);
-    acc_t r_u = acc_t(0), r_v = acc_t(0), local_z = acc_t(0);
-    acc_t gn_x = acc_t(0), gn_y = acc_t(0), gn_z = acc_t(0);
-    if (px.valid) {
-      const acc_t g_u = kMap ? static_cast<acc_t>(grad[(b * 2) * HW + p]) : g_scalar;
-      const acc_t g_v = kMap ? static_cast<acc_t>(grad[(b * 2 + 1) * HW + p]) : g_scalar;
-      r_u = g_u * prm.scale * huber_derivative(px.diff[0], prm.beta);
-      r_v = g_v * prm.scale * huber_derivative(px.diff[1], prm.beta);
-      // est2_u = -n_x Z / (f_x d), est2_v = -n_y Z / (f_y d), d = n.r; the loss has -est2_c.
-      const acc_t d2 = px.d * px.d;
-      local_z = r_u * px.nx / (px.fx * px.d) + r_v * px.ny / (px.fy * px.d);
-      // d est2_u / dn = (-Z/(fx d) + n_x Z r_x/(fx d^2), n_x Z r_y/(fx d^2), n_x Z/(fx d^2)).
-      const acc_t au = px.nx * px.Z / (px.fx * d2), av = px.ny * px.Z / (px.fy * d2);
-      gn_x = -(r_u * (-px.Z / (px.fx * px.d) + au * px.rx) + r_v * av * px.rx);
-      gn_y = -(r_u * au * px.ry + r_v * (-px.Z / (px.fy * px.d) + av * px.ry));
-      gn_z = -(r_u * au + r_v * av);
-    }
-    acc_t* w = work + b * 3 * HW + p;
-    w[0] = r_u;
-    w[HW] = r_v;
-    w[2 * HW] = local_z;
-    scalar_t* gn = grad_normal + b * 3 * HW + p;
-    gn[0] = static_cast<scalar_t>(gn_x);
-    gn[HW] = static_cast<scalar_t>(gn_y);
-    gn[2 * HW] = static_cast<scalar_t>(gn_z);
-  }
-}
-
-// Backward pass 2: grad_Z(p) = local(p) + sum_c sum_{q in 3x3 around p} r_c(q) S_c[p - q], the
-// transpose of the Sobel cross-correlation (neighbours outside the image contribute nothing).
-template <typename scalar_t, typename acc_t>
-__global__ void __launch_bounds__(kThreads)
-    consistency_backward_depth_kernel(const acc_t* __restrict__ work,
-                                      scalar_t* __restrict__ grad_depth, Shape s) {
-  const int64_t HW = s.H * s.W, n = s.B * HW;
-  for (int64_t i = global_thread(); i < n; i += grid_stride()) {
-    const int64_t b = i / HW, p = i % HW, v = p / s.W, u = p % s.W;
-    const acc_t* w = work + b * 3 * HW;
-    acc_t g = w[2 * HW + p];
-#pragma unroll
-    for (int i2 = 0; i2 < 3; ++i2) {
-#pragma unroll
-      for (int j = 0; j < 3; ++j) {
-        // est1_c(q) reads Z(q_v + i2 - 1, q_u + j - 1): p is that tap for q = p - (i2-1, j-1).
-        const int64_t qv = v - (i2 - 1), qu = u - (j - 1);
-        if (qv < 0 || qv >= s.H || qu < 0 || qu >= s.W) continue;
-        const int64_t q = qv * s.W + qu;
-        g += sobel_u<acc_t>(i2, j) * w[q] + sobel_u<acc_t>(j, i2) * w[HW + q];
+  const int64_t tiles_w = (s.W + kTileW - 1) / kTileW, tiles_h = (s.H + kTileH - 1) / kTileH;
+  const int64_t tiles = s.B * tiles_h * tiles_w;
+  for (int64_t tile = blockIdx.x; tile < tiles; tile += gridDim.x) {
+    const int64_t b = tile / (tiles_h * tiles_w);
+    const int64_t v_first = ((tile / tiles_w) % tiles_h) * kTileH;
+    const int64_t u_first = (tile % tiles_w) * kTileW;
+    for (int k = threadIdx.x; k < (kTileH + 2) * (kTileW + 2); k += blockDim.x) {
+      const int hv = k / (kTileW + 2), hu = k % (kTileW + 2);
+      const int64_t v = v_first + hv - 1, u = u_first + hu - 1;
+      acc_t r_u = acc_t(0), r_v = acc_t(0);
+      if (v >= 0 && v < s.H && u >= 0 && u < s.W) {
+        const Pixel<acc_t> px = pixel_terms(depth, normal, K, mask, b, v, u, s, prm);
+        if (px.valid) {
+          residuals<scalar_t, acc_t, kMap>(px, grad, g_scalar, b, v * s.W + u, HW, prm, r_u, r_v);
+        }
       }
+      r_tile[0][hv][hu] = r_u;
+      r_tile[1][hv][hu] = r_v;
     }
-    grad_depth[i] = static_cast<scalar_t>(g);
+    __syncthreads();
+    const int lv = threadIdx.x / kTileW, lu = threadIdx.x % kTileW;
+    const int64_t v = v_first + lv, u = u_first + lu;
+    if (v < s.H && u < s.W) {
+      const int64_t p = v * s.W + u;
+      const Pixel<acc_t> px = pixel_terms(depth, normal, K, mask, b, v, u, s, prm);
+      acc_t g = acc_t(0), gn_x = acc_t(0), gn_y = acc_t(0), gn_z = acc_t(0);
+      if (px.valid) {
+        const acc_t r_u = r_tile[0][lv + 1][lu + 1], r_v = r_tile[1][lv + 1][lu + 1];
+        // est2_u = -n_x Z / (f_x d), est2_v = -n_y Z / (f_y d), d = n.r; the loss has -est2_c.
+        const acc_t d2 = px.d * px.d;
+        g = r_u * px.nx / (px.fx * px.d) + r_v * px.ny / (px.fy * px.d);
+        // d est2_u / dn = (-Z/(fx d) + n_x Z r_x/(fx d^2), n_x Z r_y/(fx d^2), n_x Z/(fx d^2)).
+        const acc_t au = px.nx * px.Z / (px.fx * d2), av = px.ny * px.Z / (px.fy * d2);
+        gn_x = -(r_u * (-px.Z / (px.fx * px.d) + au * px.rx) + r_v * av * px.rx);
+        gn_y = -(r_u * au * px.ry + r_v * (-px.Z / (px.fy * px.d) + av * px.ry));
+        gn_z = -(r_u * au + r_v * av);
+      }
+#pragma unroll
+      for (int i2 = 0; i2 < 3; ++i2) {
+#pragma unroll
+        for (int j = 0; j < 3; ++j) {
+          // est1_c(q) reads Z(q_v + i2 - 1, q_u + j - 1): p is that tap for q = p - (i2-1, j-1),
+          // at tile position (lv + 1 - (i2-1), lu + 1 - (j-1)); outside the image r is 0.
+          const int tv = lv + 2 - i2, tu = lu + 2 - j;
+          g += sobel_u<acc_t>(i2, j) * r_tile[0][tv][tu] + sobel_u<acc_t>(j, i2) * r_tile[1][tv][tu];
+        }
+      }
+      grad_depth[b * HW + p] = static_cast<scalar_t>(g);
+      scalar_t* gn = grad_normal + b * 3 * HW + p;
+      gn[0] = static_cast<scalar_t>(gn_x);
+      gn[HW] = static_cast<scalar_t>(gn_y);
+      gn[2 * HW] = static_cast<scalar_t>(gn_z);
+    }
+    __syncthreads();  // the next tile overwrites r_tile
   }
 }
 
@@ -318,14 +332,13 @@ const bool* mask_ptr(const Prepared& p) {
   return p.mask.defined() ? p.mask.const_data_ptr<bool>() : nullptr;
 }
 
-// Sum of the loss and count of valid pixels into stats (2 elements, opmath) and, when result is
-// defined, the reduced loss into result; all on the device.
+// The reduced loss into result and the number of valid pairs into pairs (int64); on the device.
 template <typename scalar_t, typename acc_t>
-void reduce_loss(const Prepared& p, const Params<acc_t>& prm, at::Tensor& stats, at::Tensor* result) {
+void reduce_loss(const Prepared& p, const Params<acc_t>& prm, at::Tensor& pairs, at::Tensor& result) {
   const Shape& s = p.shape;
   const unsigned int blocks = blocks_for(s.B * s.H * s.W);
-  auto partial_sum = at::empty({blocks}, stats.options());
-  auto partial_count = at::empty({blocks}, stats.options().dtype(at::kLong));
+  auto partial_sum = at::empty({blocks}, p.depth.options().dtype(at::toOpMathType(p.depth.scalar_type())));
+  auto partial_count = at::empty({blocks}, pairs.options());
   auto stream = c10::cuda::getCurrentCUDAStream();
   consistency_forward_kernel<scalar_t, acc_t, false><<<blocks, kThreads, 0, stream>>>(
       p.depth.const_data_ptr<scalar_t>(), p.normal.const_data_ptr<scalar_t>(),
@@ -335,22 +348,25 @@ void reduce_loss(const Prepared& p, const Params<acc_t>& prm, at::Tensor& stats,
   consistency_total_kernel<scalar_t, acc_t><<<1, kThreads, 0, stream>>>(
       partial_sum.const_data_ptr<acc_t>(),
       partial_count.const_data_ptr<int64_t>(), blocks,
-      stats.mutable_data_ptr<acc_t>(), result ? result->mutable_data_ptr<scalar_t>() : nullptr,
+      pairs.mutable_data_ptr<int64_t>(), result.mutable_data_ptr<scalar_t>(),
       p.reduction == kReduceMean);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-at::Tensor depth_normal_consistency_cuda(const at::Tensor& depth, const at::Tensor& normal,
-                                         const at::Tensor& K, const c10::optional<at::Tensor>& mask,
-                                         double beta, double scale, double eps,
-                                         c10::string_view reduction) {
+// The loss and the number of valid (pixel, component) pairs (0 for reduction "none").
+std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_forward_cuda(
+    const at::Tensor& depth, const at::Tensor& normal, const at::Tensor& K,
+    const c10::optional<at::Tensor>& mask, double beta, double scale, double eps,
+    c10::string_view reduction) {
   c10::cuda::CUDAGuard device_guard(depth.device());
   const Prepared p = prepare(depth, normal, K, mask, reduction);
   const Shape& s = p.shape;
   const int64_t pixels = s.B * s.H * s.W;
+  const auto count_options = p.depth.options().dtype(at::kLong);
   if (p.reduction == kReduceNone) {
     auto loss_map = at::empty({s.B, 2, s.H, s.W}, p.depth.options());
-    if (pixels == 0) return loss_map;
+    auto no_count = at::zeros({}, count_options);
+    if (pixels == 0) return {loss_map, no_count};
     AT_DISPATCH_FLOATING_TYPES_AND2(
         at::ScalarType::Half, at::ScalarType::BFloat16, p.depth.scalar_type(),
         "depth_normal_consistency_cuda", [&] {
@@ -362,24 +378,32 @@ at::Tensor depth_normal_consistency_cuda(const at::Tensor& depth, const at::Tens
                   nullptr, nullptr, s, params_of<acc_t>(beta, scale, eps));
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
-    return loss_map;
+    return {loss_map, no_count};
   }
-  if (pixels == 0) return at::zeros({}, p.depth.options());
+  if (pixels == 0) return {at::zeros({}, p.depth.options()), at::zeros({}, count_options)};
   auto result = at::empty({}, p.depth.options());
+  auto pairs = at::empty({}, count_options);
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::ScalarType::Half, at::ScalarType::BFloat16, p.depth.scalar_type(),
       "depth_normal_consistency_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
-        auto stats = at::empty({2}, p.depth.options().dtype(at::toOpMathType(p.depth.scalar_type())));
-        reduce_loss<scalar_t, acc_t>(p, params_of<acc_t>(beta, scale, eps), stats, &result);
+        reduce_loss<scalar_t, acc_t>(p, params_of<acc_t>(beta, scale, eps), pairs, result);
       });
-  return result;
+  return {result, pairs};
+}
+
+at::Tensor depth_normal_consistency_cuda(const at::Tensor& depth, const at::Tensor& normal,
+                                         const at::Tensor& K, const c10::optional<at::Tensor>& mask,
+                                         double beta, double scale, double eps,
+                                         c10::string_view reduction) {
+  return std::get<0>(
+      depth_normal_consistency_forward_cuda(depth, normal, K, mask, beta, scale, eps, reduction));
 }
 
 std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cuda(
     const at::Tensor& grad_in, const at::Tensor& depth, const at::Tensor& normal,
-    const at::Tensor& K, const c10::optional<at::Tensor>& mask, double beta, double scale,
-    double eps, c10::string_view reduction) {
+    const at::Tensor& K, const c10::optional<at::Tensor>& mask, const at::Tensor& count,
+    double beta, double scale, double eps, c10::string_view reduction) {
   c10::cuda::CUDAGuard device_guard(depth.device());
   const Prepared p = prepare(depth, normal, K, mask, reduction);
   const Shape& s = p.shape;
@@ -398,16 +422,19 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cuda(
               " differs from depth dtype ", depth.scalar_type());
   TORCH_CHECK(grad_in.device() == depth.device(), "depth_normal_consistency backward: grad is on ",
               grad_in.device(), " but depth is on ", depth.device());
+  TORCH_CHECK(count.numel() == 1 && count.scalar_type() == at::kLong && count.device() == depth.device(),
+              "depth_normal_consistency backward: count must be the forward's int64 count of valid "
+              "pairs on ", depth.device(), ", got ", count.scalar_type(), " of shape ", count.sizes(),
+              " on ", count.device());
   const auto grad = grad_in.contiguous();
+  const auto pairs = count.contiguous();
   auto grad_depth = at::empty_like(p.depth);
   auto grad_normal = at::empty_like(p.normal);
   const int64_t pixels = s.B * s.H * s.W;
   if (pixels == 0) return {grad_depth, grad_normal};
 
-  const auto acc_type = at::toOpMathType(depth.scalar_type());
-  auto work = at::empty({s.B, 3, s.H, s.W}, p.depth.options().dtype(acc_type));
-  auto stats = at::empty({2}, p.depth.options().dtype(acc_type));
-  const unsigned int blocks = blocks_for(pixels);
+  const int64_t tiles = s.B * ((s.H + kTileH - 1) / kTileH) * ((s.W + kTileW - 1) / kTileW);
+  const unsigned int blocks = blocks_for(tiles * kThreads);
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::ScalarType::Half, at::ScalarType::BFloat16, p.depth.scalar_type(),
@@ -415,18 +442,13 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cuda(
         using acc_t = at::opmath_type<scalar_t>;
         const auto prm = params_of<acc_t>(beta, scale, eps);
         const bool mean = p.reduction == kReduceMean;
-        // The mean divides by the number of valid pairs: counted again here, on the device.
-        if (mean) reduce_loss<scalar_t, acc_t>(p, prm, stats, nullptr);
-        auto local = map ? consistency_backward_local_kernel<scalar_t, acc_t, true>
-                         : consistency_backward_local_kernel<scalar_t, acc_t, false>;
-        local<<<blocks, kThreads, 0, stream>>>(
-            grad.const_data_ptr<scalar_t>(), stats.const_data_ptr<acc_t>(), mean,
+        auto kernel = map ? consistency_backward_kernel<scalar_t, acc_t, true>
+                          : consistency_backward_kernel<scalar_t, acc_t, false>;
+        kernel<<<blocks, kThreads, 0, stream>>>(
+            grad.const_data_ptr<scalar_t>(), pairs.const_data_ptr<int64_t>(), mean,
             p.depth.const_data_ptr<scalar_t>(), p.normal.const_data_ptr<scalar_t>(),
-            p.K.const_data_ptr<acc_t>(), mask_ptr(p), work.mutable_data_ptr<acc_t>(),
+            p.K.const_data_ptr<acc_t>(), mask_ptr(p), grad_depth.mutable_data_ptr<scalar_t>(),
             grad_normal.mutable_data_ptr<scalar_t>(), s, prm);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-        consistency_backward_depth_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
-            work.const_data_ptr<acc_t>(), grad_depth.mutable_data_ptr<scalar_t>(), s);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
   return {grad_depth, grad_normal};
@@ -437,5 +459,6 @@ std::tuple<at::Tensor, at::Tensor> depth_normal_consistency_backward_cuda(
 
 TORCH_LIBRARY_IMPL(nassd, CUDA, m) {
   m.impl("depth_normal_consistency", &nassd::depth_normal_consistency_cuda);
+  m.impl("_depth_normal_consistency_forward", &nassd::depth_normal_consistency_forward_cuda);
   m.impl("_depth_normal_consistency_backward", &nassd::depth_normal_consistency_backward_cuda);
 }

@@ -11,6 +11,8 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <vector>
+
 #include "ops/cuda/launch.cuh"
 
 namespace nassd {
@@ -81,19 +83,20 @@ __global__ void __launch_bounds__(kThreads)
 }
 
 // grad_s = (g - y (y.g)) / |s| where |s| > eps (the normalisation's Jacobian), g / eps where the
-// denominator is the constant eps; every slice gets grad_s.
+// denominator is the constant eps; written once per pixel to grad_s (B,1,C,H,W), which the op
+// returns expanded over the slices.
 template <typename scalar_t, typename acc_t, int kChannels>
 __global__ void __launch_bounds__(kThreads)
     normalized_slice_sum_backward_kernel(const scalar_t* __restrict__ grad,
                                          const scalar_t* __restrict__ x,
-                                         scalar_t* __restrict__ grad_x, Shape s, acc_t eps) {
+                                         scalar_t* __restrict__ grad_s, Shape s, acc_t eps) {
   const int64_t n = s.B * s.HW;
   for (int64_t i = global_thread(); i < n; i += grid_stride()) {
     const int64_t b = i / s.HW, hw = i % s.HW;
     const PixelSums<scalar_t, acc_t, kChannels> sums(x + b * s.S * s.C * s.HW + hw, s);
     const acc_t n_s = sums.norm();
     const scalar_t* g_bp = grad + b * s.C * s.HW + hw;
-    scalar_t* gx_bp = grad_x + b * s.S * s.C * s.HW + hw;
+    scalar_t* gs_bp = grad_s + b * s.C * s.HW + hw;
     const bool normalised = n_s > eps;
     // y.g with y = s / |s| (only needed where |s| > eps).
     acc_t y_dot_g = acc_t(0);
@@ -106,10 +109,7 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
     for (int64_t c = 0; c < sums.channels(); ++c) {
       const acc_t g = static_cast<acc_t>(g_bp[c * s.HW]);
-      const acc_t g_s = normalised ? (g - sums[c] / n_s * y_dot_g) / n_s : g / eps;
-      const scalar_t out = static_cast<scalar_t>(g_s);
-      scalar_t* p = gx_bp + c * s.HW;
-      for (int64_t k = 0; k < s.S; ++k, p += s.C * s.HW) *p = out;
+      gs_bp[c * s.HW] = static_cast<scalar_t>(normalised ? (g - sums[c] / n_s * y_dot_g) / n_s : g / eps);
     }
   }
 }
@@ -170,8 +170,9 @@ at::Tensor normalized_slice_sum_backward_cuda(const at::Tensor& grad_in, const a
   const auto x = x_in.contiguous();
   const auto grad = grad_in.contiguous();
   const Shape s = shape_of(x);
-  auto grad_x = at::empty_like(x);
-  if (grad_x.numel() == 0) return grad_x;
+  const std::vector<int64_t> x_shape(x.sizes().begin(), x.sizes().end());
+  auto grad_s = at::empty({s.B, 1, s.C, x.size(3), x.size(4)}, x.options());
+  if (grad_s.numel() == 0 || s.S == 0) return grad_s.expand(x_shape);
   const unsigned int blocks = blocks_for(s.B * s.HW);
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(
@@ -180,9 +181,9 @@ at::Tensor normalized_slice_sum_backward_cuda(const at::Tensor& grad_in, const a
         using acc_t = at::opmath_type<scalar_t>;
         NASSD_LAUNCH_BY_CHANNELS(s.C, normalized_slice_sum_backward_kernel,
                                  grad.const_data_ptr<scalar_t>(), x.const_data_ptr<scalar_t>(),
-                                 grad_x.mutable_data_ptr<scalar_t>(), s, static_cast<acc_t>(eps));
+                                 grad_s.mutable_data_ptr<scalar_t>(), s, static_cast<acc_t>(eps));
       });
-  return grad_x;
+  return grad_s.expand(x_shape);
 }
 
 #undef NASSD_LAUNCH_BY_CHANNELS
