@@ -12,8 +12,9 @@
 # SANITIZER_K / RACECHECK_K replace their pytest -k expressions (default: the CUDA cases without
 # gradcheck, opcheck and torch.compile, which re-run the same kernels many times); PYTEST_ARGS
 # replaces "-q -x"; BENCH_ARGS are added to bench_ops.py; *_TIMEOUT (seconds) bound the steps so
-# that the call ends inside its limit with its logs. Build + tests + sanitizers fit one 10-minute
-# call (GPU_BENCH=0 GPU_SANITIZER=1), the benchmark a second one (GPU_TESTS=0).
+# that the call ends inside its limit with its logs. On a machine with a 10-minute limit per call,
+# split the work: GPU_BENCH=0 (build + tests), then GPU_TESTS=0 GPU_BENCH=0 GPU_SANITIZER=1
+# (memcheck + racecheck; the build is incremental), then GPU_TESTS=0 (benchmark).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/build/gpu_out}
