@@ -40,7 +40,10 @@ def floating(name: str, x: torch.Tensor) -> None:
 
 
 def same_device(ref_name: str, ref: torch.Tensor, **others: Optional[torch.Tensor]) -> None:
+    # Runs before the shape checks of the others, so it is the first to meet a list or a number.
     for name, t in others.items():
+        if t is not None and not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
         if t is not None and t.device != ref.device:
             raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
 
@@ -114,6 +117,11 @@ def slice_net(volume, weights, dilations, shared, reduce) -> None:
     tensor("volume", volume, (5,), "(B,C,S,H,W) volume")
     floating("volume", volume)
     choice("reduce", reduce, ("sum", "normalized_sum", "none"))
+    for name, values in (("weights", weights), ("dilations", dilations)):
+        # A tensor has a length too: its first dimension, which would be miscounted as layers.
+        if isinstance(values, torch.Tensor) or not hasattr(values, "__len__"):
+            raise TypeError(f"{name} must be a list or tuple (one entry per layer), got "
+                            f"{type(values).__name__}")
     if len(weights) == 0 or len(weights) != len(dilations):
         raise ValueError(f"weights and dilations must be non-empty and of equal length, got "
                          f"{len(weights)} weights and {len(dilations)} dilations")

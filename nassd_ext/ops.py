@@ -47,6 +47,8 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
     Every reference pixel (u, v) and hypothesis depth z is back-projected, moved into the source
     camera and projected; ``src`` is sampled there bilinearly (zero outside the image and for
     points at or behind the source camera). No sampling grid or warped copy is materialised.
+    A hypothesis at a negative depth (behind the reference camera), at depth 0 or NaN samples
+    nothing: its plane (or pixel) of the warped source is all zeros, with no error.
 
     Args:
         ref: (B,C,H,W) reference features.
@@ -55,7 +57,8 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
         K_src: (B,3,3) intrinsics of ``src`` at its resolution.
         src_T_ref: (B,4,4) or (B,3,4) pose, ``X_src = R X_ref + t``.
         depths: (B,D) depths of fronto-parallel planes, or (B,D,H,W) per-pixel hypotheses, in
-            metres, positive; ``inf`` is the plane at infinity (the kernels use 1/z).
+            metres, positive; ``inf`` is the plane at infinity (the kernels use 1/z); a
+            depth <= 0 or NaN gives zeros.
         mode: ``"concat"`` -> (B,2C,D,H,W) = [ref broadcast over D; warped src];
             ``"warp"`` -> (B,C,D,H,W) warped src; ``"correlation"`` -> (B,G,D,H,W), per group of
             C/G channels the mean of ref * warped src.

@@ -8,6 +8,7 @@ Half and bfloat16 inputs are computed in float32 and the result is cast back.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import List, Optional, Sequence
 
 import torch
@@ -42,7 +43,8 @@ def source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int)
     infinity (w = 0) is the pure rotation M p.
 
     Returns x, y (B,D,H,W) source pixel coordinates and ``valid`` (B,D,H,W), False for points at
-    or behind the source camera.
+    or behind the source camera and for hypotheses at negative or NaN depth (behind the reference
+    camera: since q = w K_src X_src, q_z > 0 with w < 0 would be a point behind both cameras).
     """
     with _no_autocast(depths):
         return _source_coordinates(K_ref, K_src, src_T_ref, depths, height, width)
@@ -50,6 +52,9 @@ def source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int)
 
 def _no_autocast(x: torch.Tensor):
     # Camera geometry and the loss stay in float32/float64 under autocast (as the kernels do).
+    # Devices without autocast (meta: shape inference) have nothing to turn off.
+    if not torch.amp.is_autocast_available(x.device.type):
+        return contextlib.nullcontext()
     return torch.autocast(x.device.type, enabled=False)
 
 
@@ -68,7 +73,7 @@ def _source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int
     w = w.view(B, -1, 1, 1, 1) if depths.dim() == 2 else w.unsqueeze(2)
     q = (M @ p).view(B, 1, 3, height, width) + w * m  # (B,D,3,H,W)
     z = q[:, :, 2]
-    valid = z > 0
+    valid = (z > 0) & (w[:, :, 0] >= 0)
     safe_z = torch.where(valid, z, torch.ones_like(z))
     return q[:, :, 0] / safe_z, q[:, :, 1] / safe_z, valid
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from nassd.cli import main
@@ -21,6 +23,15 @@ def write_tiny_data(root: Path) -> Path:
     write_synthetic_dataset(root, num_scenes=3, views_per_scene=3, height=SIZE[0],
                             width=SIZE[1], seed=0, test_fraction=0.34)
     return root
+
+
+def depth_in_millimetres(data_dir: Path, out: Path) -> Path:
+    """A copy of a synthetic data set with its depth maps stored in millimetres."""
+    shutil.copytree(data_dir, out)
+    for scene in out.glob("scene_*"):
+        for depth in scene.glob("[0-9][0-9][0-9][0-9].npy"):
+            np.save(depth, np.load(depth) * 1000.0)
+    return out
 
 
 def write_tiny_config(path: Path, data_dir: Path, out_dir: Path, **top) -> Path:

@@ -1,4 +1,4 @@
-"""Checkpoints: atomic writes, rotation, RNG round trips, clear errors for bad files."""
+"""Checkpoints: atomic writes, checksums, rotation, RNG round trips, clear errors for bad files."""
 import random
 
 import numpy as np
@@ -7,11 +7,18 @@ import torch
 
 from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, CheckpointManager,
                               capture_rng_state, latest_checkpoint, load_checkpoint,
-                              restore_rng_state, save_atomic)
+                              newest_intact_checkpoint, restore_rng_state, save_atomic,
+                              state_checksum)
 
 
 def _state(step):
     return {"config": {}, "model": {"w": torch.full((2,), float(step))}}
+
+
+def _checkpoint(step):
+    """A complete checkpoint of ``_state(step)``, as CheckpointManager writes it."""
+    ckpt = {"format": FORMAT, "version": VERSION, "step": step, **_state(step)}
+    return {**ckpt, "checksum": state_checksum(ckpt)}
 
 
 def test_manager_keeps_last_and_best(tmp_path):
@@ -30,7 +37,7 @@ def test_manager_keeps_last_and_best(tmp_path):
 
 def test_atomic_write_leaves_old_file_when_save_fails(tmp_path, monkeypatch):
     path = tmp_path / "ckpt.pt"
-    save_atomic({"format": FORMAT, "version": VERSION, "step": 1, **_state(1)}, path)
+    save_atomic(_checkpoint(1), path)
 
     def broken_save(obj, file):
         file.write(b"partial")
@@ -46,7 +53,7 @@ def test_atomic_write_leaves_old_file_when_save_fails(tmp_path, monkeypatch):
 
 def test_corrupt_and_foreign_files_name_the_file(tmp_path):
     truncated = tmp_path / "truncated.pt"
-    save_atomic({"format": FORMAT, "version": VERSION, "step": 1, **_state(1)}, truncated)
+    save_atomic(_checkpoint(1), truncated)
     truncated.write_bytes(truncated.read_bytes()[:40])
     with pytest.raises(CheckpointError, match="truncated.pt cannot be read"):
         load_checkpoint(truncated)
@@ -65,3 +72,46 @@ def test_rng_state_round_trip_through_a_file(tmp_path):
     random.seed(9), np.random.seed(9), torch.manual_seed(9)
     restore_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True)["rng"])
     assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
+
+
+def test_empty_file_is_named_not_a_crash(tmp_path):
+    (tmp_path / "step_00000001.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"step_00000001.pt is empty \(0 bytes\)"):
+        load_checkpoint(tmp_path / "step_00000001.pt")
+
+
+def test_manager_replaces_an_empty_best_and_removes_dead_temporaries(tmp_path):
+    (tmp_path / "best.pt").write_bytes(b"")
+    (tmp_path / ".step_00000002.pt.tmp999999999").write_bytes(b"")  # a killed writer's
+    with pytest.warns(UserWarning, match="best.pt is empty"):
+        manager = CheckpointManager(tmp_path, keep_last=2)
+    assert not (tmp_path / ".step_00000002.pt.tmp999999999").exists()
+    manager.save(_state(3), 3, 0.5)
+    assert load_checkpoint(tmp_path / "best.pt")["step"] == 3
+
+
+def test_flipped_bytes_fail_the_checksum(tmp_path):
+    CheckpointManager(tmp_path).save({"config": {}, "model": {"w": torch.arange(64.0)}}, 1)
+    path = tmp_path / "step_00000001.pt"
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(torch.arange(64.0).numpy().tobytes())  # the tensor's stored bytes
+    assert at > 0
+    data[at + 100] ^= 0x10
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="step_00000001.pt is damaged.*checksum"):
+        load_checkpoint(path)
+
+
+def test_newest_intact_checkpoint_falls_back_past_a_truncated_one(tmp_path):
+    manager = CheckpointManager(tmp_path, keep_last=3)
+    for step in (1, 2):
+        manager.save(_state(step), step)
+    newest = tmp_path / "step_00000002.pt"
+    newest.write_bytes(newest.read_bytes()[:200])
+    with pytest.warns(UserWarning, match="step_00000002.pt cannot be read.*falling back to "
+                                         "step_00000001.pt"):
+        path, ckpt = newest_intact_checkpoint(tmp_path)
+    assert path.name == "step_00000001.pt" and ckpt["step"] == 1
+    (tmp_path / "step_00000001.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="no intact checkpoint.*step_00000001.pt is empty"):
+        newest_intact_checkpoint(tmp_path)

@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from cli_helpers import SIZE, run_cli, write_tiny_config, write_tiny_data
+from cli_helpers import (SIZE, depth_in_millimetres, run_cli, write_tiny_config,
+                         write_tiny_data)
 from nassd.data import read_scene
 from nassd.data.geometry import relative_pose
 
@@ -118,3 +119,37 @@ def test_bench_runs_the_scripts_or_says_where_they_are(tmp_path, monkeypatch, ca
     (tmp_path / "bench_ops.py").write_text("import sys; print('ran', sys.argv[1:])")
     assert run_cli("bench", "ops", "--iters", "3") == 0
     assert "ran ['--iters', '3']" in capfd.readouterr().out
+
+
+
+def test_synth_onto_an_existing_file_names_it(tmp_path, capsys):
+    (tmp_path / "taken").write_text("")
+    assert run_cli("synth", tmp_path / "taken", "--scenes", 1, "--height", 32,
+                   "--width", 48) == 1
+    assert "taken is a file, not a folder" in capsys.readouterr().err
+
+
+def test_evaluate_with_no_scorable_image_is_an_error(trained, tmp_path, capsys):
+    data_dir, checkpoint = trained
+    mm = depth_in_millimetres(data_dir, tmp_path / "mm")
+    assert run_cli("evaluate", "--checkpoint", checkpoint, "--data", f"synthetic={mm}",
+                   "--ops", "reference", "--out-dir", tmp_path / "out", "--no-progress") == 1
+    assert "no image has ground truth to score" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_infer_rejects_a_source_image_of_another_size(trained, tmp_path, capsys):
+    from PIL import Image
+
+    data_dir, checkpoint = trained
+    scene = read_scene(data_dir / "scene_00000")
+    np.savetxt(tmp_path / "K.txt", scene.K)
+    np.savetxt(tmp_path / "pose.txt", relative_pose(scene.poses[1], scene.poses[0]))
+    big = tmp_path / "big.png"
+    Image.open(scene.images[1]).resize((2 * SIZE[1], 2 * SIZE[0])).save(big)
+    assert run_cli("infer", "--checkpoint", checkpoint, "--ref", scene.images[0],
+                   "--src", big, "--K", tmp_path / "K.txt", "--poses", tmp_path / "pose.txt",
+                   "--ops", "reference", "--out-dir", tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert f"big.png is {2 * SIZE[0]}x{2 * SIZE[1]} but the reference" in err
+    assert not (tmp_path / "out" / "depth.npy").exists()

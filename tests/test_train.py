@@ -1,8 +1,10 @@
-"""Training: exact resume, non-finite losses, stage 2, and clear errors for bad inputs."""
+"""Training: exact resume, non-finite values, lost work, stage 2, and clear errors."""
 import pytest
 import torch
 
-from cli_helpers import TINY_MODEL, run_cli, write_tiny_config, write_tiny_data
+from cli_helpers import (TINY_MODEL, depth_in_millimetres, run_cli, write_tiny_config,
+                         write_tiny_data)
+from nassd.checkpoint import load_checkpoint
 from nassd.config import TrainConfig, apply_overrides
 from nassd.logging_utils import read_csv_log
 from nassd.train import NonFiniteLossError, train
@@ -112,3 +114,148 @@ def test_validation_picks_the_best_checkpoint(data_dir, tmp_path):
     best = torch.load(tmp_path / "val" / "checkpoints" / "best.pt", weights_only=True)
     assert best["metric"] == pytest.approx(min(row["abs_rel"] for row in rows))
     assert result.checkpoint.name == "step_00000002.pt"
+
+
+def poisoned_loss(train_module, poison, when):
+    """NASLoss whose terms are passed through ``poison(terms, output)`` on the calls ``n`` (1, 2,
+    ...) where ``when(n)`` holds."""
+
+    class PoisonedLoss(train_module.NASLoss):
+        calls = 0
+
+        def forward(self, output, *args, **kwargs):
+            terms = super().forward(output, *args, **kwargs)
+            PoisonedLoss.calls += 1
+            return poison(terms, output) if when(PoisonedLoss.calls) else terms
+
+    return PoisonedLoss
+
+
+def nan_gradient(terms, output):
+    # A finite loss whose gradient is NaN: d sqrt(x)/dx = inf at 0, times 0.
+    return {**terms, "total": terms["total"] + 0 * torch.sqrt(output.depth.sum() * 0)}
+
+
+def weights_are_finite(path) -> bool:
+    model = torch.load(path, weights_only=True)["model"]
+    return all(torch.isfinite(v).all() for v in model.values() if v.is_floating_point())
+
+
+def test_no_usable_depth_stops_and_names_the_data_set(data_dir, tmp_path):
+    mm = depth_in_millimetres(data_dir, tmp_path / "mm")
+    with pytest.raises(ValueError, match=r"'synthetic' at .*mm: none of the first 5 batches "
+                                         r"has ground-truth depth.*span \[\d+"):
+        train(tiny_config(mm, tmp_path / "run", steps=20, ckpt_every=100), progress=False)
+    rows = read_csv_log(tmp_path / "run" / "train_log.csv")
+    assert [row["usable_depth"] for row in rows] == [0.0] * 5
+    assert not (tmp_path / "run" / "checkpoints").exists()   # nothing trained: nothing saved
+
+
+def test_skip_nonfinite_skips_a_nan_gradient_and_keeps_the_weights_finite(data_dir, tmp_path,
+                                                                         monkeypatch):
+    import nassd.train as train_module
+
+    monkeypatch.setattr(train_module, "NASLoss", poisoned_loss(train_module, nan_gradient,
+                                                                lambda n: n == 2))
+    result = train(tiny_config(data_dir, tmp_path / "skip", steps=4, skip_nonfinite=True),
+                   progress=False)
+    assert result.skipped == 1 and len(result.losses) == 3
+    assert all(torch.isfinite(torch.tensor(result.losses)))
+    for path in (tmp_path / "skip" / "checkpoints").iterdir():
+        assert weights_are_finite(path), path.name
+    assert 0 < read_csv_log(tmp_path / "skip" / "train_log.csv")[0]["usable_depth"] <= 1
+
+
+def test_consecutive_skips_stop_the_run(data_dir, tmp_path, monkeypatch):
+    import nassd.train as train_module
+
+    nan_loss = lambda terms, output: {**terms, "total": terms["total"] * float("nan")}  # noqa: E731
+    monkeypatch.setattr(train_module, "NASLoss", poisoned_loss(train_module, nan_loss,
+                                                                lambda n: n >= 2))
+    with pytest.raises(NonFiniteLossError, match="5 steps in a row skipped"):
+        train(tiny_config(data_dir, tmp_path / "run", steps=8, skip_nonfinite=True),
+              progress=False)
+    # The last step with finite weights was saved on the way out; nothing non-finite ever was.
+    for path in (tmp_path / "run" / "checkpoints").iterdir():
+        assert weights_are_finite(path), path.name
+
+
+def test_nonfinite_weights_are_never_saved(data_dir, tmp_path, monkeypatch):
+    step = torch.optim.Adam.step
+
+    def poisoning_step(self, *args, **kwargs):
+        out = step(self, *args, **kwargs)
+        self.param_groups[0]["params"][0].data.fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", poisoning_step)
+    with pytest.raises(NonFiniteLossError, match="weights are non-finite at step 1"):
+        train(tiny_config(data_dir, tmp_path / "run", steps=2, ckpt_every=1,
+                          skip_nonfinite=True), progress=False)
+    assert not list((tmp_path / "run" / "checkpoints").glob("*.pt"))
+
+
+def test_an_error_in_a_data_file_saves_the_last_step(data_dir, tmp_path, monkeypatch):
+    import nassd.train as train_module
+
+    build = train_module.build_dataset
+
+    class BadFileAtFifthRead(torch.utils.data.Dataset):
+        def __init__(self, base):
+            self.base, self.reads = base, 0
+
+        def __len__(self):
+            return len(self.base)
+
+        def __getitem__(self, index):
+            self.reads += 1
+            if self.reads == 5:   # step 3's first sample (batch size 2)
+                raise ValueError("scene_00000/0001.npy: not a depth map")
+            return self.base[index]
+
+    monkeypatch.setattr(train_module, "build_dataset",
+                        lambda *args, **kwargs: BadFileAtFifthRead(build(*args, **kwargs)))
+    with pytest.raises(ValueError, match="0001.npy: not a depth map"):
+        train(tiny_config(data_dir, tmp_path / "run", steps=5, ckpt_every=100), progress=False)
+    monkeypatch.undo()
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "step_00000002.pt")
+    # The same state a checkpoint of an uninterrupted run writes at step 2.
+    train(tiny_config(data_dir, tmp_path / "straight", steps=2), progress=False)
+    straight = load_checkpoint(tmp_path / "straight" / "checkpoints" / "step_00000002.pt")
+    for key, value in straight["model"].items():
+        assert torch.equal(saved["model"][key], value), key
+    assert torch.equal(saved["rng"]["torch"], straight["rng"]["torch"])
+
+
+def test_resume_falls_back_past_a_truncated_checkpoint_and_stops_at_the_end(data_dir,
+                                                                           tmp_path):
+    train(tiny_config(data_dir, tmp_path / "run", steps=2, ckpt_every=1), progress=False)
+    newest = tmp_path / "run" / "checkpoints" / "step_00000002.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])
+    with pytest.warns(UserWarning, match="step_00000002.pt cannot be read.*falling back to "
+                                         "step_00000001.pt"):
+        resumed = train(tiny_config(data_dir, tmp_path / "run", steps=3), resume="latest",
+                        progress=False)
+    assert len(resumed.losses) == 2 and resumed.step == 3
+    config = (tmp_path / "run" / "config.yaml").read_text()
+    with pytest.raises(ValueError, match="step_00000003.pt is at step 3, at or past --steps 2"):
+        train(tiny_config(data_dir, tmp_path / "run", steps=2), resume="latest",
+              progress=False)
+    assert (tmp_path / "run" / "config.yaml").read_text() == config
+
+
+def test_workers_do_not_change_the_data(data_dir):
+    from nassd.datasets import AugmentedDataset, SampleStream, build_dataset
+
+    # Upscaling crops: torch's bilinear resampling rounds by thread count.
+    dataset = AugmentedDataset(build_dataset("synthetic", data_dir), seed=0, crop=(32, 32),
+                               scale_range=(1.0, 2.0))
+    batches = {}
+    for workers in (0, 2):
+        loader = torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=workers,
+                                             sampler=SampleStream(len(dataset), seed=0))
+        stream = iter(loader)
+        batches[workers] = [next(stream) for _ in range(3)]
+    for one, other in zip(batches[0], batches[2]):
+        for key in one:
+            assert torch.equal(one[key], other[key]), key

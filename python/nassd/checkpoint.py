@@ -1,30 +1,36 @@
-"""Checkpoints: atomic writes, rotation (last K + best), RNG state, and models rebuilt from them.
+"""Checkpoints: atomic writes, checksums, rotation (last K + best), RNG state, models from them.
 
 A checkpoint is a dict saved with ``torch.save``::
 
-    format: "nassd-checkpoint", version: 1
+    format: "nassd-checkpoint", version: 2
     config: the TrainConfig as a plain dict (config.py) — enough to rebuild the model
     model: state dict of the NASModel (not of a DDP wrapper)
     step, optimizer, scheduler, scaler (fp16), rng, metric (the value "best" is judged by)
+    checksum: SHA-256 of every other entry, tensors by their bytes (:func:`state_checksum`)
 
 It holds only tensors and plain Python values, so it loads with ``weights_only=True``.
-A write goes to a temporary file in the same folder, is flushed to disk, and replaces the target
-with ``os.replace``: a crash leaves either the old file or the new one, never half of one.
+Writes are atomic (atomic.py): a crash leaves either the old file or the new one, never half of
+one. The checksum catches what the file format does not: bytes changed on the disk or in a copy
+load as other weights without it. Version 1 files (no checksum) still load, unverified.
 """
 
 from __future__ import annotations
 
-import os
+import hashlib
 import random
 import re
+import warnings
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import torch
 
+from .atomic import DiskFullError, atomic_write, remove_stale_temporaries
+
 FORMAT = "nassd-checkpoint"
-VERSION = 1
+VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
 
 
@@ -33,20 +39,41 @@ class CheckpointError(RuntimeError):
 
 
 def save_atomic(obj, path: str | Path) -> Path:
-    """``torch.save(obj, path)`` through a temporary file and ``os.replace``."""
+    """``torch.save(obj, path)`` through a temporary file and ``os.replace`` (atomic.py)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "wb") as file:
+        with atomic_write(path, "wb") as file:
             torch.save(obj, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
+    except DiskFullError as error:
+        raise CheckpointError(f"checkpoint not saved: {error.strerror}; the files already "
+                              "there are kept") from error
     return path
+
+
+def state_checksum(state: dict) -> str:
+    """SHA-256 over a checkpoint's entries but ``checksum``: keys, plain values by ``repr``,
+    tensors by dtype, shape and bytes."""
+    digest = hashlib.sha256()
+    _digest(digest, {k: v for k, v in state.items() if k != "checksum"})
+    return digest.hexdigest()
+
+
+def _digest(digest, value) -> None:
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"T{t.dtype}{tuple(value.shape)}".encode())
+        digest.update(memoryview(t.view(torch.uint8).numpy()))
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}".encode())
+        for key, item in value.items():
+            _digest(digest, key)
+            _digest(digest, item)
+    elif isinstance(value, (list, tuple)):
+        digest.update(f"L{len(value)}".encode())
+        for item in value:
+            _digest(digest, item)
+    else:
+        digest.update(f"V{value!r}".encode())
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
@@ -54,21 +81,29 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path}: no such file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes): a write that never "
+                              "finished, or a damaged copy")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # torch raises many types for a damaged zip/pickle
+        first = (str(error).splitlines() or [""])[0][:200]
         raise CheckpointError(f"checkpoint {path} cannot be read — truncated or corrupt? "
-                              f"({type(error).__name__}: {str(error).splitlines()[0][:200]})"
-                              ) from error
+                              f"({type(error).__name__}: {first})") from error
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a nassd checkpoint "
                               f"(no format: {FORMAT!r} entry)")
-    if ckpt.get("version") != VERSION:
+    if ckpt.get("version") not in _READABLE_VERSIONS:
         raise CheckpointError(f"checkpoint {path} has format version {ckpt.get('version')}, "
-                              f"this nassd reads version {VERSION}")
-    for key in ("config", "model", "step"):
+                              f"this nassd reads versions "
+                              f"{', '.join(map(str, _READABLE_VERSIONS))}")
+    for key in ("config", "model", "step") + (("checksum",) if ckpt["version"] >= 2 else ()):
         if key not in ckpt:
             raise CheckpointError(f"checkpoint {path} lacks its {key!r} entry")
+    if ckpt["version"] >= 2 and state_checksum(ckpt) != ckpt["checksum"]:
+        raise CheckpointError(f"checkpoint {path} is damaged: its contents do not match the "
+                              "checksum stored when it was written (bytes changed on the disk "
+                              "or in a copy)")
     return ckpt
 
 
@@ -105,16 +140,20 @@ class CheckpointManager:
     def __init__(self, directory: str | Path, keep_last: int = 3):
         self.directory = Path(directory)
         self.keep_last = keep_last
+        remove_stale_temporaries(self.directory)
         best = self.directory / "best.pt"
         self.best_metric = float("inf")
         if best.is_file():
             try:
-                self.best_metric = float(load_checkpoint(best).get("metric", float("inf")))
-            except CheckpointError:
-                pass  # a damaged best.pt is replaced by the next checkpoint
+                metric = load_checkpoint(best).get("metric")
+            except CheckpointError as error:
+                warnings.warn(f"{error}; the next checkpoint replaces it", stacklevel=2)
+            else:
+                self.best_metric = float("inf") if metric is None else float(metric)
 
     def save(self, state: dict, step: int, metric: Optional[float] = None) -> Path:
         state = {"format": FORMAT, "version": VERSION, "step": step, "metric": metric, **state}
+        state["checksum"] = state_checksum(state)
         path = save_atomic(state, self.directory / f"step_{step:08d}.pt")
         if metric is not None and metric < self.best_metric:
             self.best_metric = metric
@@ -139,6 +178,27 @@ def latest_checkpoint(directory: str | Path) -> Optional[Path]:
     return files[-1] if files else None
 
 
+def newest_intact_checkpoint(directory: str | Path) -> tuple[Path, dict]:
+    """The newest ``step_*.pt`` of a folder that loads and passes its checksum, with its
+    contents; each newer damaged one is reported in a warning. Raises ``FileNotFoundError`` if
+    the folder has none, :class:`CheckpointError` (naming each) if none is intact."""
+    files = step_checkpoints(directory)
+    if not files:
+        raise FileNotFoundError(f"no checkpoint in {directory}")
+    damaged = []
+    for path in reversed(files):
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as error:
+            damaged.append(str(error))
+            continue
+        for message in damaged:
+            warnings.warn(f"{message}; falling back to {path.name}, the newest intact one",
+                          stacklevel=2)
+        return path, ckpt
+    raise CheckpointError(f"no intact checkpoint in {directory}: " + "; ".join(damaged))
+
+
 def model_from_checkpoint(ckpt: dict, ops: str = "fused", checkpoint_activations: bool = False,
                           path: str | Path = "checkpoint"):
     """The NASModel a checkpoint describes, with its weights loaded, in eval mode."""
@@ -154,18 +214,3 @@ def model_from_checkpoint(ckpt: dict, ops: str = "fused", checkpoint_activations
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model of its own "
                               f"config ({str(error).splitlines()[0]})") from error
     return model.eval(), config
-
-
-def _fsync_dir(directory: Path) -> None:
-    # The rename is durable only once the folder's entry is on disk (POSIX); best effort
-    # elsewhere (Windows cannot open a folder).
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -9,6 +9,7 @@ continue exactly, and DDP ranks see disjoint parts of the same permutation.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -142,9 +143,22 @@ class AugmentedDataset(torch.utils.data.Dataset):
             transforms.append(RandomScaleCrop(tuple(self.crop), self.scale_range, generator))
         if self.jitter:
             transforms.append(PhotometricJitter(generator=generator))
-        sample = Compose(*transforms)(sample)
-        sample = resize_sample(sample, network_size(*sample["ref_image"].shape[-2:]))
+        with _one_thread():
+            sample = Compose(*transforms)(sample)
+            sample = resize_sample(sample, network_size(*sample["ref_image"].shape[-2:]))
         return {**sample, "index": torch.tensor(index), "epoch": torch.tensor(epoch)}
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """Resampling on one thread, as in a DataLoader worker: torch's bilinear interpolation rounds
+    differently with other thread counts, and the data must not depend on ``--workers``."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class SampleStream(torch.utils.data.Sampler):

@@ -238,6 +238,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
                                 batch_size=args.batch_size)
+        if not report.summary.get("all", {}).get("images"):
+            raise ValueError(f"--data {name}={path}: no image has ground truth to score "
+                             f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "
+                             "model's range): depth in other units, or all unknown?")
         summaries[label], rows[label] = report.summary, report.rows
     print(format_report(flatten(summaries)))
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {

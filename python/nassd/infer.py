@@ -42,13 +42,25 @@ def read_pose(path: str | Path) -> torch.Tensor:
     return torch.from_numpy(pose).float()
 
 
+def load_sources(paths: list, ref_path, ref_image: torch.Tensor) -> torch.Tensor:
+    """The source images, (S,3,H,W); each must have the reference's size, as in training and
+    evaluation: the views share one K, which a resized image would no longer fit."""
+    images = [load_image(p) for p in paths]
+    for path, image in zip(paths, images):
+        if image.shape != ref_image.shape:
+            raise ValueError(f"source image {path} is {image.shape[1]}x{image.shape[2]} but the "
+                             f"reference {ref_path} is {ref_image.shape[1]}x"
+                             f"{ref_image.shape[2]}: the views share one K, so they must have "
+                             "one size (resize them, and K, beforehand)")
+    return torch.stack(images)
+
+
 def sample_from_files(ref: Path, srcs: list[Path], K_path: Path, poses: list[Path]) -> dict:
     if len(srcs) != len(poses):
         raise ValueError(f"--src gives {len(srcs)} images but --poses {len(poses)} poses: "
                          "one src_T_ref pose file per source image")
     ref_image = load_image(ref)
-    size = tuple(ref_image.shape[-2:])
-    src_images = torch.stack([load_image(s, size) for s in srcs])
+    src_images = load_sources(srcs, ref, ref_image)
     K = torch.from_numpy(read_matrix(K_path, (3, 3))).float()
     return {"ref_image": ref_image, "src_images": src_images, "K": K,
             "src_T_ref": torch.stack([read_pose(p) for p in poses])}
@@ -65,10 +77,10 @@ def sample_from_scene(scene_dir: Path, ref_frame: int, src_frames: Optional[list
             raise ValueError(f"--src-frames: {i} is not another frame of {scene_dir} "
                              f"(0..{count - 1})")
     ref_image = load_image(scene.images[ref_frame])
-    size = tuple(ref_image.shape[-2:])
     poses = [relative_pose(scene.poses[j], scene.poses[ref_frame]) for j in sources]
     return {"ref_image": ref_image,
-            "src_images": torch.stack([load_image(scene.images[j], size) for j in sources]),
+            "src_images": load_sources([scene.images[j] for j in sources],
+                                       scene.images[ref_frame], ref_image),
             "K": torch.from_numpy(scene.K).float(),
             "src_T_ref": torch.from_numpy(np.stack(poses)).float()}
 

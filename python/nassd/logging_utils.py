@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 from typing import Optional
+
+from .atomic import atomic_write, remove_stale_temporaries
 
 
 class CsvLog:
     """Rows of scalars appended to a CSV file; the columns are fixed by the first row written.
 
     On resume from step s, rows after s (written after the checkpoint, before the crash) are
-    dropped, so the file reads as one uninterrupted run.
+    dropped, so the file reads as one uninterrupted run; that rewrite is atomic (a kill during it
+    leaves the old file). A log without a header (an empty file) starts afresh, with a warning.
     """
 
     def __init__(self, path: str | Path, resume_step: Optional[int] = None):
@@ -23,8 +27,16 @@ class CsvLog:
         with open(self.path, newline="") as file:
             reader = csv.DictReader(file)
             self.columns = reader.fieldnames
-            rows = [row for row in reader if int(row["step"]) <= resume_step]
-        self._rewrite(rows)
+            if self.columns is None or "step" not in self.columns:
+                warnings.warn(f"{self.path} has no header row: starting it afresh", stacklevel=2)
+                self.columns = None
+                rows = []
+            else:
+                rows = [row for row in reader if int(row["step"]) <= resume_step]
+        if self.columns is None:
+            self.path.unlink()
+        else:
+            self._rewrite(rows)
 
     def write(self, row: dict) -> None:
         new = self.columns is None
@@ -37,7 +49,7 @@ class CsvLog:
             writer.writerow(row)
 
     def _rewrite(self, rows: list[dict]) -> None:
-        with open(self.path, "w", newline="") as file:
+        with atomic_write(self.path, "w") as file:
             writer = csv.DictWriter(file, self.columns)
             writer.writeheader()
             writer.writerows(rows)
@@ -55,6 +67,7 @@ class TrainLogger:
     def __init__(self, out_dir: str | Path, resume_step: Optional[int] = None,
                  tensorboard: bool = True):
         out_dir = Path(out_dir)
+        remove_stale_temporaries(out_dir)  # of log rewrites that were killed
         self.csv = CsvLog(out_dir / "train_log.csv", resume_step)
         self.val_csv = CsvLog(out_dir / "val_log.csv", resume_step)
         self.writer = None

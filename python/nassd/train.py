@@ -10,6 +10,13 @@ A run folder holds ``config.yaml``, ``checkpoints/step_*.pt`` (the last K) and `
 ``train_log.csv`` (+ ``val_log.csv``) and ``tensorboard/``. ``--resume`` restores the model,
 optimizer, scheduler, scaler, RNG states and step; the data order is a function of the seed and
 the step (datasets.py), so the resumed run sees the batches the uninterrupted one would have.
+
+Failures stop the run loudly and lose as little as possible: SIGINT/SIGTERM finish the step
+under way, save a checkpoint and exit (status 128 + signal); any other error saves the last
+completed step on the way out (unless its weights are non-finite — those are never saved); a
+data set whose first batches hold no usable ground-truth depth is an error; ``--skip-nonfinite``
+skips steps with a non-finite loss or gradient and gives up after
+:data:`MAX_CONSECUTIVE_SKIPS` in a row.
 """
 
 from __future__ import annotations
@@ -18,6 +25,8 @@ import argparse
 import contextlib
 import math
 import random
+import signal
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -29,14 +38,14 @@ import torch
 from tqdm import tqdm
 
 from .checkpoint import (CheckpointManager, capture_rng_state, latest_checkpoint,
-                         load_checkpoint, restore_rng_state)
+                         load_checkpoint, newest_intact_checkpoint, restore_rng_state)
 from .config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides, config_from_dict,
                      load_config, parse_set_option, parse_size, save_config)
 from .datasets import AugmentedDataset, ResizedDataset, SampleStream, build_dataset
 from .distributed import DistContext, init_distributed, shutdown_distributed
 from .evaluate import evaluate_model, to_device
 from .logging_utils import TrainLogger
-from .losses import NASLoss
+from .losses import NASLoss, depth_mask
 from .models import NASModel
 from .precision import autocast, grad_scaler
 
@@ -46,10 +55,19 @@ RESUMABLE_CHANGES = ("steps", "time_budget", "log_every", "ckpt_every", "keep_la
                      "val_samples", "device", "ops", "checkpoint_activations", "out_dir",
                      "skip_nonfinite")
 _TERMS = ("total", "depth", "depth_init", "normal", "consistency")
+# --skip-nonfinite gives up after this many skipped steps in a row: the model or the data is broken.
+MAX_CONSECUTIVE_SKIPS = 5
+# A run stops when this many batches from its start hold no usable ground-truth depth pixel.
+NO_DEPTH_BATCHES = 5
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class NonFiniteLossError(RuntimeError):
-    """The loss became NaN or infinite (and ``--skip-nonfinite`` was not given)."""
+    """The loss, gradients or weights became NaN or infinite (and could not be skipped)."""
+
+
+class NoUsableDepthError(ValueError):
+    """The training batches hold no ground-truth depth inside the model's sweep range."""
 
 
 @dataclass
@@ -58,8 +76,9 @@ class TrainResult:
     step: int                                   # the last step run (trained or skipped)
     losses: list = field(default_factory=list)  # total loss of each step of this call
     checkpoint: Optional[Path] = None           # the last checkpoint written
-    stop_reason: str = "steps"                  # "steps" or "time budget"
-    skipped: int = 0                            # steps skipped for a non-finite loss
+    stop_reason: str = "steps"                  # "steps", "time budget", "SIGINT" or "SIGTERM"
+    skipped: int = 0                            # steps skipped for a non-finite loss or gradient
+    signal: Optional[int] = None                # the signal that stopped the run
 
 
 def build_model(config: TrainConfig) -> NASModel:
@@ -94,13 +113,16 @@ def resolve_resume(config: TrainConfig, resume: str) -> tuple[TrainConfig, dict,
     """The checkpoint to resume from and the configuration to continue with: the checkpoint's,
     with the :data:`RESUMABLE_CHANGES` taken from ``config`` (other differences are reported)."""
     if resume in ("latest", "auto"):
-        path = latest_checkpoint(Path(config.out_dir) / "checkpoints")
-        if path is None:
-            raise FileNotFoundError(
-                f"--resume: no checkpoint in {Path(config.out_dir) / 'checkpoints'}")
+        try:
+            path, ckpt = newest_intact_checkpoint(Path(config.out_dir) / "checkpoints")
+        except FileNotFoundError as error:
+            raise FileNotFoundError(f"--resume: {error}") from None
     else:
         path = Path(resume)
-    ckpt = load_checkpoint(path)
+        ckpt = load_checkpoint(path)
+    if int(ckpt["step"]) >= config.steps:
+        raise ValueError(f"--resume: {path} is at step {ckpt['step']}, at or past --steps "
+                         f"{config.steps}: nothing to train (raise --steps to continue)")
     saved = config_from_dict(ckpt["config"], f"{path}: config").to_dict()
     current = config.to_dict()
     for key in RESUMABLE_CHANGES:
@@ -146,6 +168,12 @@ class _Trainer:
         self.device = context.device
         self.out_dir = Path(config.out_dir)
         self.start_step = int(ckpt["step"]) if ckpt else 0
+        self.completed = self.saved = self.start_step  # last step run / saved
+        self.updating = False          # inside the optimizer update (a half-updated state)
+        self.rng_after_step = None     # RNG states at the end of the last completed step
+        self.stop_signal: Optional[int] = None
+        self.no_depth = NO_DEPTH_BATCHES  # batches without usable depth still allowed
+        self.observed_depth: Optional[tuple[float, float]] = None
         random.seed(config.seed + context.rank)
         np.random.seed(config.seed + context.rank)
 
@@ -209,14 +237,69 @@ class _Trainer:
             self.scaler.load_state_dict(ckpt["scaler"])
         restore_rng_state(ckpt["rng"])
 
-    def _state(self) -> dict:
+    def _state(self, rng: Optional[dict] = None) -> dict:
         return {"config": self.config.to_dict(), "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None,
-                "rng": capture_rng_state()}
+                "rng": rng if rng is not None else capture_rng_state()}
+
+    def _nonfinite_weights(self) -> Optional[str]:
+        """The first parameter or buffer holding NaN or inf, or None."""
+        for name, value in self.model.state_dict().items():
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                return name
+        return None
+
+    def _save(self, manager: CheckpointManager, step: int, metric: Optional[float],
+              rng: Optional[dict] = None) -> Path:
+        bad = self._nonfinite_weights()
+        if bad is not None:
+            raise NonFiniteLossError(f"the weights are non-finite at step {step} ({bad}): "
+                                     "they are not saved; the last checkpoint written is kept")
+        path = manager.save(self._state(rng), step, metric)
+        self.saved = step
+        return path
+
+    def _save_on_the_way_out(self, manager: CheckpointManager, result: TrainResult,
+                             error: BaseException) -> None:
+        """After an error, save the last completed step if it is not saved yet and sound."""
+        if self.updating or self.completed <= self.saved or isinstance(error, NoUsableDepthError):
+            return
+        try:
+            result.checkpoint = self._save(manager, self.completed, None, self.rng_after_step)
+        except (NonFiniteLossError, OSError, RuntimeError) as failure:
+            tqdm.write(f"no checkpoint saved on the way out: {failure}")
+        else:
+            tqdm.write(f"saved {result.checkpoint} (step {self.completed}) before stopping; "
+                       "continue with --resume")
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self):
+        """SIGINT/SIGTERM: finish the step under way, checkpoint and stop; a second one acts at
+        once (the previous handler)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {}
+
+        def stop(signum, frame):
+            self.stop_signal = signum
+            signal.signal(signum, previous[signum])
+
+        for signum in _STOP_SIGNALS:
+            previous[signum] = signal.signal(signum, stop)
+        try:
+            yield
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
 
     def run(self) -> TrainResult:
+        with self._stop_on_signals():
+            return self._run()
+
+    def _run(self) -> TrainResult:
         config, context = self.config, self.context
         main = context.is_main
         result = TrainResult(self.out_dir, self.start_step)
@@ -233,15 +316,24 @@ class _Trainer:
         interval: list[float] = []
         validation: Optional[float] = None
         self.model.train()
+        consecutive_skips = 0
         try:
             for step in range(self.start_step + 1, config.steps + 1):
                 step_start = time.perf_counter()
                 terms = self._step(step, batches)
-                result.step = step
+                self.completed = result.step = step
+                self.rng_after_step = capture_rng_state()
                 bar.update(step - bar.n)
                 if terms is None:
                     result.skipped += 1
+                    consecutive_skips += 1
+                    if consecutive_skips >= MAX_CONSECUTIVE_SKIPS:
+                        raise NonFiniteLossError(
+                            f"{consecutive_skips} steps in a row skipped for non-finite values "
+                            f"(to step {step}): the model or the data is broken; the last "
+                            "checkpoint with finite weights is kept")
                 else:
+                    consecutive_skips = 0
                     result.losses.append(terms["total"])
                     interval.append(terms["total"])
                     bar.set_postfix(loss=f"{terms['total']:.4f}",
@@ -252,23 +344,31 @@ class _Trainer:
                     logger.log(step, {**terms, "lr": self.scheduler.get_last_lr()[0],
                                       "samples_per_s": self._samples_per_step() / seconds,
                                       "elapsed_s": time.perf_counter() - started})
+                if terms is not None:
+                    self._check_depth(step, terms["usable_depth"])
                 if self.val_data is not None and step % config.val_every == 0:
                     validation = self._validate(step, logger)
                 out_of_time = (config.time_budget is not None
                                and time.perf_counter() - started > config.time_budget)
-                out_of_time = context.any(out_of_time)
-                if step % config.ckpt_every == 0 or step == config.steps or out_of_time:
+                stopping = context.any(out_of_time or self.stop_signal is not None)
+                if step % config.ckpt_every == 0 or step == config.steps or stopping:
                     # best.pt: lowest validation Abs Rel, else lowest mean training loss
                     # since the previous checkpoint.
                     metric = validation if validation is not None else (
                         float(np.mean(interval)) if interval else None)
                     interval = []
                     if main:
-                        result.checkpoint = manager.save(self._state(), step, metric)
+                        result.checkpoint = self._save(manager, step, metric)
                     context.barrier()
-                if out_of_time:
-                    result.stop_reason = "time budget"
+                if stopping:
+                    result.signal = self.stop_signal
+                    result.stop_reason = ("time budget" if self.stop_signal is None
+                                          else signal.Signals(self.stop_signal).name)
                     break
+        except BaseException as error:
+            if main:
+                self._save_on_the_way_out(manager, result, error)
+            raise
         finally:
             bar.close()
             if logger is not None:
@@ -283,8 +383,10 @@ class _Trainer:
         config = self.config
         self.optimizer.zero_grad(set_to_none=True)
         sums = dict.fromkeys(_TERMS, 0.0)
+        usable = 0.0
         for micro in range(config.accumulate):
             batch = to_device(next(batches), self.device)
+            usable += self._usable_depth(batch["depth"]) / config.accumulate
             last = micro == config.accumulate - 1
             sync = (self.net.no_sync() if self.context.enabled and not last
                     else contextlib.nullcontext())
@@ -295,29 +397,79 @@ class _Trainer:
                 terms = self.loss_fn(output, batch["depth"], batch.get("normal"), batch["K"])
                 total = terms["total"]
                 if self.context.any(not bool(torch.isfinite(total.detach()))):
-                    return self._non_finite(step, micro, batch, terms)
+                    return self._non_finite(step, "loss", f"micro-batch {micro}", batch, terms)
                 loss = total / config.accumulate
                 (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
             for key in _TERMS:
                 sums[key] += float(terms[key].detach()) / config.accumulate
+        # A finite loss can still have non-finite gradients, and one such update poisons every
+        # weight. GradScaler (fp16) skips those steps itself and lowers its scale.
+        if self.scaler is None and self.context.any(self._nonfinite_gradient() is not None):
+            return self._non_finite(step, f"gradient of {self._nonfinite_gradient()}",
+                                    "the step's last micro-batch", batch, terms)
         if config.optim.grad_clip:
             if self.scaler is not None:
                 self.scaler.unscale_(self.optimizer)
             torch.nn.utils.clip_grad_norm_(
                 [p for p in self.model.parameters() if p.requires_grad], config.optim.grad_clip)
+        self.updating = True
         if self.scaler is not None:
             self.scaler.step(self.optimizer)
             self.scaler.update()
         else:
             self.optimizer.step()
         self.scheduler.step()
-        values = self.context.mean(torch.tensor([sums[k] for k in _TERMS], dtype=torch.float64))
-        return dict(zip(_TERMS, values.tolist()))
+        self.updating = False
+        values = self.context.mean(torch.tensor([sums[k] for k in _TERMS] + [usable],
+                                                dtype=torch.float64)).tolist()
+        return {**dict(zip(_TERMS, values)), "usable_depth": values[-1]}
 
-    def _non_finite(self, step: int, micro: int, batch: dict, terms: dict) -> None:
+    def _usable_depth(self, depth: torch.Tensor) -> float:
+        """The fraction of ground-truth pixels inside the sweep range (those the loss sees);
+        when it is 0, the range of the finite positive depths is kept for the error message."""
+        fraction = float(depth_mask(depth, self.loss_fn.mindepth,
+                                    self.loss_fn.maxdepth).float().mean())
+        if fraction == 0:
+            known = depth[torch.isfinite(depth) & (depth > 0)]
+            self.observed_depth = ((float(known.min()), float(known.max())) if known.numel()
+                                   else None)
+        return fraction
+
+    def _check_depth(self, step: int, usable: float) -> None:
+        """Warn of a batch without usable depth; stop if the run has met none from its start."""
+        if usable > 0:
+            self.no_depth = None  # usable depth was met: later empty batches only warn
+            return
+        lo, hi = self.loss_fn.mindepth, self.loss_fn.maxdepth
+        if self.context.is_main:
+            tqdm.write(f"warning: step {step}: no usable ground-truth depth in the batch "
+                       f"(finite, in [{lo:g}, {hi:g}] m): it trains nothing")
+        if self.no_depth is None:
+            return
+        self.no_depth -= 1
+        if self.no_depth > 0 and step < self.config.steps:
+            return
+        data = self.config.data
+        seen = (f"their finite positive depths span [{self.observed_depth[0]:g}, "
+                f"{self.observed_depth[1]:g}]" if self.observed_depth
+                else "they hold no finite positive depth at all")
+        raise NoUsableDepthError(
+            f"data set {data.dataset!r} at {data.path}: none of the first "
+            f"{step - self.start_step} batches has ground-truth depth the loss can use (finite, "
+            f"in [mindepth, D*mindepth] = [{lo:g}, {hi:g}] m); {seen}. Depth in millimetres? "
+            "Check the depth files, or set --mindepth and --planes to the scene's range")
+
+    def _nonfinite_gradient(self) -> Optional[str]:
+        """The first parameter whose gradient holds NaN or inf, or None (one sync per call)."""
+        named = [(n, p.grad) for n, p in self.model.named_parameters() if p.grad is not None]
+        if not named or bool(torch.stack([torch.isfinite(g).all() for _, g in named]).all()):
+            return None
+        return next(n for n, g in named if not bool(torch.isfinite(g).all()))
+
+    def _non_finite(self, step: int, what: str, where: str, batch: dict, terms: dict) -> None:
         samples = ", ".join(self._describe(int(i)) for i in batch["index"].tolist())
         values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
-        message = (f"non-finite loss at step {step} (micro-batch {micro}, epoch "
+        message = (f"non-finite {what} at step {step} ({where}, epoch "
                    f"{int(batch['epoch'][0])}): {values}; batch samples: {samples}")
         if not self.config.skip_nonfinite:
             raise NonFiniteLossError(message + ". Check these samples' ground truth, lower the "
@@ -422,4 +574,5 @@ def run_train(args: argparse.Namespace) -> int:
     if result.checkpoint is not None:
         note = f" ({result.stop_reason})" if result.stop_reason != "steps" else ""
         print(f"trained to step {result.step}{note}; last checkpoint {result.checkpoint}")
-    return 0
+    # Stopped by a signal: the shell's convention, 128 + the signal number.
+    return 0 if result.signal is None else 128 + result.signal

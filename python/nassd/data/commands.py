@@ -32,6 +32,9 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_synth(args: argparse.Namespace) -> None:
+    if args.out.exists() and not args.out.is_dir():
+        raise NotADirectoryError(f"{args.out} is a file, not a folder: give a folder to write "
+                                 "the data set into")
     scenes = write_synthetic_dataset(args.out, args.scenes, args.views, args.height, args.width,
                                      args.seed)
     print(f"wrote {len(scenes)} scenes of {args.views} views to {args.out}")

@@ -1,0 +1,111 @@
+"""Training as a separate process meets signals, kill -9 and a full disk, and loses nothing.
+
+Each test starts ``nassd train`` (or a resume) as a subprocess on the tiny model, acts on it by
+its PID at a chosen moment, and checks what is left in the run folder.
+"""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from cli_helpers import write_tiny_config, write_tiny_data
+from nassd.checkpoint import load_checkpoint, step_checkpoints
+from nassd.logging_utils import read_csv_log
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "python"),
+                                                    os.environ.get("PYTHONPATH", "")])}
+TRAIN = [sys.executable, "-m", "nassd.cli", "train", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return write_tiny_data(tmp_path_factory.mktemp("tiny_data"))
+
+
+def wait_for(condition, process, seconds=240.0):
+    """Poll ``condition()`` until it holds; fail if the process ends first or time runs out."""
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if process.poll() is not None:
+            pytest.fail(f"training ended early ({process.returncode}): "
+                        f"{process.stderr.read().decode()[-2000:]}")
+        if time.monotonic() > deadline:
+            process.kill()
+            pytest.fail("training made no progress in time")
+        time.sleep(0.05)
+
+
+def logged_steps(run: Path) -> int:
+    try:
+        return len(read_csv_log(run / "train_log.csv"))
+    except (FileNotFoundError, KeyError, ValueError):
+        return 0
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_saves_a_checkpoint_and_exits(data_dir, tmp_path, signum):
+    run = tmp_path / "run"
+    config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run)
+    process = subprocess.Popen(TRAIN + ["--config", str(config), "--steps", "1000",
+                                        "--ckpt-every", "1000"],
+                               env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait_for(lambda: logged_steps(run) >= 2, process)
+    os.kill(process.pid, signum)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 128 + signum, err.decode()[-2000:]
+    # The step under way was finished and saved: the checkpoint is the last logged step.
+    (saved,) = step_checkpoints(run / "checkpoints")
+    step = load_checkpoint(saved)["step"]
+    assert step == logged_steps(run) >= 2
+    assert f"trained to step {step} ({signal.Signals(signum).name})" in out.decode()
+
+
+def test_kill_during_the_log_rewrite_of_a_resume_loses_no_row(data_dir, tmp_path):
+    run = tmp_path / "run"
+    config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run, ckpt_every=1)
+    subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV, check=True,
+                   capture_output=True)
+    assert logged_steps(run) == 2
+    # The resume drops the rows after its checkpoint by rewriting the log; it is killed inside
+    # that rewrite, once rows are being written.
+    ready = tmp_path / "rewriting"
+    script = textwrap.dedent(f"""
+        import csv, pathlib, sys, time
+        def stall(self, rows):
+            pathlib.Path({str(ready)!r}).write_text("1")
+            time.sleep(600)
+        csv.DictWriter.writerows = stall
+        from nassd.cli import main
+        sys.exit(main({TRAIN[3:] + ["--config", str(config), "--steps", "3", "--resume"]!r}))
+    """)
+    process = subprocess.Popen([sys.executable, "-c", script], env=ENV,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait_for(ready.exists, process)
+    os.kill(process.pid, signal.SIGKILL)
+    process.communicate(timeout=60)
+    assert [row["step"] for row in read_csv_log(run / "train_log.csv")] == [1, 2]
+    resumed = subprocess.run(TRAIN + ["--config", str(config), "--steps", "3", "--resume"],
+                             env=ENV, capture_output=True)
+    assert resumed.returncode == 0, resumed.stderr.decode()[-2000:]
+    assert [row["step"] for row in read_csv_log(run / "train_log.csv")] == [1, 2, 3]
+    assert sorted(p.name for p in run.iterdir() if p.name.startswith(".")) == []
+
+
+def test_a_full_disk_names_the_checkpoint(data_dir, tmp_path):
+    run = tmp_path / "run"
+    config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run)
+    # Files of at most 64 KiB: the config and the log fit, a checkpoint does not.
+    command = " ".join(TRAIN + ["--config", str(config), "--steps", "1"])
+    result = subprocess.run(["bash", "-c", f"ulimit -f 64 && exec {command}"], env=ENV,
+                            capture_output=True)
+    err = result.stderr.decode()
+    assert result.returncode == 1, err[-2000:]
+    assert "Traceback" not in err
+    assert f"cannot write {run / 'checkpoints' / 'step_00000001.pt'}: the disk is full" in err
+    assert list((run / "checkpoints").iterdir()) == []   # no half file, no temporary
