@@ -22,6 +22,8 @@ def _autocast_dtype(x: torch.Tensor) -> Optional[torch.dtype]:
     feature tensors of the volume ops run in the low-precision dtype (the memory saving), the
     loss and the normalisation in float32. Cameras, poses and depths are never cast down.
     """
+    if not isinstance(x, torch.Tensor):
+        return None  # the argument checks that follow name it
     device_type = x.device.type
     if device_type not in ("cpu", "cuda") or not torch.is_autocast_enabled(device_type):
         return None
@@ -31,7 +33,8 @@ def _autocast_dtype(x: torch.Tensor) -> Optional[torch.dtype]:
 def _cast(dtype: Optional[torch.dtype], *tensors):
     if dtype is None:
         return tensors
-    return tuple(t if t is None or not t.is_floating_point() else t.to(dtype) for t in tensors)
+    return tuple(t.to(dtype) if isinstance(t, torch.Tensor) and t.is_floating_point() else t
+                 for t in tensors)
 
 
 # Working-set budget for slice_net's automatic chunk: slices are folded into the batch until one
@@ -47,8 +50,9 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
     Every reference pixel (u, v) and hypothesis depth z is back-projected, moved into the source
     camera and projected; ``src`` is sampled there bilinearly (zero outside the image and for
     points at or behind the source camera). No sampling grid or warped copy is materialised.
-    A hypothesis at a negative depth (behind the reference camera), at depth 0 or NaN samples
-    nothing: its plane (or pixel) of the warped source is all zeros, with no error.
+    Only depths in (0, inf] sample: a hypothesis at a negative depth (behind the reference
+    camera, -inf included), at depth 0 or NaN gives zeros in the warped source (and no gradient),
+    with no error.
 
     Args:
         ref: (B,C,H,W) reference features.
@@ -58,7 +62,7 @@ def plane_sweep_volume(ref: torch.Tensor, src: torch.Tensor, K_ref: torch.Tensor
         src_T_ref: (B,4,4) or (B,3,4) pose, ``X_src = R X_ref + t``.
         depths: (B,D) depths of fronto-parallel planes, or (B,D,H,W) per-pixel hypotheses, in
             metres, positive; ``inf`` is the plane at infinity (the kernels use 1/z); a
-            depth <= 0 or NaN gives zeros.
+            depth outside (0, inf] (negative, zero, NaN) gives zeros.
         mode: ``"concat"`` -> (B,2C,D,H,W) = [ref broadcast over D; warped src];
             ``"warp"`` -> (B,C,D,H,W) warped src; ``"correlation"`` -> (B,G,D,H,W), per group of
             C/G channels the mean of ref * warped src.

@@ -43,8 +43,8 @@ def source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int)
     infinity (w = 0) is the pure rotation M p.
 
     Returns x, y (B,D,H,W) source pixel coordinates and ``valid`` (B,D,H,W), False for points at
-    or behind the source camera and for hypotheses at negative or NaN depth (behind the reference
-    camera: since q = w K_src X_src, q_z > 0 with w < 0 would be a point behind both cameras).
+    or behind the source camera and for depths outside (0, inf] (negative ones are behind the
+    reference camera: since q = w K_src X_src, q_z > 0 with w < 0 is a point behind both cameras).
     """
     with _no_autocast(depths):
         return _source_coordinates(K_ref, K_src, src_T_ref, depths, height, width)
@@ -73,7 +73,8 @@ def _source_coordinates(K_ref, K_src, src_T_ref, depths, height: int, width: int
     w = w.view(B, -1, 1, 1, 1) if depths.dim() == 2 else w.unsqueeze(2)
     q = (M @ p).view(B, 1, 3, height, width) + w * m  # (B,D,3,H,W)
     z = q[:, :, 2]
-    valid = (z > 0) & (w[:, :, 0] >= 0)
+    # Depths in (0, inf] only: w >= 0 with a positive sign (1/-inf = -0 is behind the camera too).
+    valid = (z > 0) & (w[:, :, 0] >= 0) & ~torch.signbit(w[:, :, 0])
     safe_z = torch.where(valid, z, torch.ones_like(z))
     return q[:, :, 0] / safe_z, q[:, :, 1] / safe_z, valid
 

@@ -153,3 +153,20 @@ def test_infer_rejects_a_source_image_of_another_size(trained, tmp_path, capsys)
     err = capsys.readouterr().err
     assert f"big.png is {2 * SIZE[0]}x{2 * SIZE[1]} but the reference" in err
     assert not (tmp_path / "out" / "depth.npy").exists()
+
+
+def test_infer_refuses_a_checkpoint_with_nan_weights(trained, tmp_path, capsys):
+    import torch
+
+    from nassd.checkpoint import CheckpointManager, load_checkpoint
+
+    data_dir, checkpoint = trained
+    state = load_checkpoint(checkpoint)
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    state["model"][name] = torch.full_like(state["model"][name], float("nan"))
+    bad = CheckpointManager(tmp_path).save(
+        {k: v for k, v in state.items() if k not in ("format", "version", "step", "checksum")}, 1)
+    assert run_cli("infer", "--checkpoint", bad, "--scene", data_dir / "scene_00000",
+                   "--ops", "reference", "--out-dir", tmp_path / "out") == 1
+    assert f"holds non-finite weights ({name})" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "depth.npy").exists()

@@ -58,10 +58,11 @@ inline void project_taps(const T* P, T u, T v, T w, int64_t Hs, int64_t Ws, Bili
   t.base = 0;
   t.weight[0] = t.weight[1] = t.weight[2] = t.weight[3] = T(0);
   const T q2 = P[6] * u + P[7] * v + P[8] + w * P[11];
-  // q = w K_src X_src, so q2 = w z_src. A hypothesis at negative depth (w < 0; NaN depth gives NaN)
-  // is behind the reference camera and samples nothing; for w >= 0, q2 <= 0 is a point at or
-  // behind the source camera (and NaN, from 0 * inf, e.g. depth 0): no sample either.
-  if (!(w >= T(0)) || !(q2 > T(0))) return;
+  // q = w K_src X_src, so q2 = w z_src. Only depths in (0, inf] are points in front of the
+  // reference camera: a negative depth (w < 0, or w = -0 for -inf), -0 (w = -inf) or NaN samples
+  // nothing. For the others, q2 <= 0 is a point at or behind the source camera (and NaN, from
+  // 0 * inf, is depth 0): no sample either.
+  if (!(w >= T(0)) || std::signbit(w) || !(q2 > T(0))) return;
   const T x = (P[0] * u + P[1] * v + P[2] + w * P[9]) / q2;
   const T y = (P[3] * u + P[4] * v + P[5] + w * P[10]) / q2;
   // Bounds in floating point before any conversion to int: huge, inf and NaN coordinates fail

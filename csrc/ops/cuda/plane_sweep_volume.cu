@@ -57,9 +57,9 @@ __device__ __forceinline__ Taps<acc_t> no_taps() {
 }
 
 // Where reference pixel (u,v) at inverse depth w lands in the (Hs,Ws) source image, as bilinear
-// taps. P is one row of plane_sweep_projection: M (row-major 3x3), then m. Hypotheses at negative
-// depth (w < 0, behind the reference camera), points at or behind the source camera (q2 = w z_src
-// <= 0) and samples whose four taps all lie outside read zero. The bounds are
+// taps. P is one row of plane_sweep_projection: M (row-major 3x3), then m. Depths outside (0, inf]
+// (w < 0 or w = -0: behind the reference camera; NaN), points at or behind the source camera
+// (q2 = w z_src <= 0) and samples whose four taps all lie outside read zero. The bounds are
 // tested in floating point before any conversion to int, so huge, infinite and NaN coordinates
 // (points near the source camera plane, depth 0) are safe: every comparison with NaN fails.
 template <typename acc_t>
@@ -68,7 +68,7 @@ __device__ __forceinline__ Taps<acc_t> project(const acc_t* __restrict__ P, acc_
   const acc_t q0 = P[0] * u + P[1] * v + P[2] + w * P[9];
   const acc_t q1 = P[3] * u + P[4] * v + P[5] + w * P[10];
   const acc_t q2 = P[6] * u + P[7] * v + P[8] + w * P[11];
-  if (!(w >= acc_t(0)) || !(q2 > acc_t(0))) return no_taps<acc_t>();  // w < 0: negative depth
+  if (!(w >= acc_t(0)) || signbit(w) || !(q2 > acc_t(0))) return no_taps<acc_t>();
   const acc_t x = q0 / q2, y = q1 / q2;
   if (!(x > acc_t(-1) && x < acc_t(Ws) && y > acc_t(-1) && y < acc_t(Hs))) return no_taps<acc_t>();
   const acc_t xf = ::floor(x), yf = ::floor(y);
