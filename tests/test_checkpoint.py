@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from nassd.atomic import atomic_write
 from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, CheckpointManager,
                               capture_rng_state, latest_checkpoint, load_checkpoint,
                               newest_intact_checkpoint, restore_rng_state, save_atomic,
@@ -35,18 +36,13 @@ def test_manager_keeps_last_and_best(tmp_path):
     assert load_checkpoint(tmp_path / "best.pt")["step"] == 2
 
 
-def test_atomic_write_leaves_old_file_when_save_fails(tmp_path, monkeypatch):
+def test_atomic_write_leaves_old_file_when_a_write_fails(tmp_path):
     path = tmp_path / "ckpt.pt"
     save_atomic(_checkpoint(1), path)
-
-    def broken_save(obj, file):
-        file.write(b"partial")
-        raise OSError("disk full")
-
-    monkeypatch.setattr(torch, "save", broken_save)
     with pytest.raises(OSError, match="disk full"):
-        save_atomic(_state(2), path)
-    monkeypatch.undo()
+        with atomic_write(path, "wb") as file:
+            file.write(b"partial")
+            raise OSError("disk full")
     assert load_checkpoint(path)["step"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]   # no temporary left behind
 

@@ -100,10 +100,19 @@ def test_kill_during_the_log_rewrite_of_a_resume_loses_no_row(data_dir, tmp_path
 def test_a_full_disk_names_the_checkpoint(data_dir, tmp_path):
     run = tmp_path / "run"
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run)
-    # Files of at most 64 KiB: the config and the log fit, a checkpoint does not.
-    command = " ".join(TRAIN + ["--config", str(config), "--steps", "1"])
-    result = subprocess.run(["bash", "-c", f"ulimit -f 64 && exec {command}"], env=ENV,
-                            capture_output=True)
+    # `ulimit -f 64` during the run: files of at most 64 KiB, so the config and the log fit and a
+    # checkpoint does not. The limit is lifted before the interpreter exits (its shutdown maps
+    # files, which the limit would turn into SIGBUS).
+    script = textwrap.dedent(f"""
+        import resource, sys
+        from nassd.cli import main
+        hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, hard))
+        status = main({TRAIN[3:] + ["--config", str(config), "--steps", "1"]!r})
+        resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
+        sys.exit(status)
+    """)
+    result = subprocess.run([sys.executable, "-c", script], env=ENV, capture_output=True)
     err = result.stderr.decode()
     assert result.returncode == 1, err[-2000:]
     assert "Traceback" not in err

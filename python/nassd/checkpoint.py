@@ -17,6 +17,7 @@ load as other weights without it. Version 1 files (no checksum) still load, unve
 from __future__ import annotations
 
 import hashlib
+import io
 import random
 import re
 import warnings
@@ -41,9 +42,13 @@ class CheckpointError(RuntimeError):
 def save_atomic(obj, path: str | Path) -> Path:
     """``torch.save(obj, path)`` through a temporary file and ``os.replace`` (atomic.py)."""
     path = Path(path)
+    # Serialised in memory first: torch.save reports a failed write as a RuntimeError of its zip
+    # writer, hiding the OSError (and its errno) that says the disk is full.
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
     try:
         with atomic_write(path, "wb") as file:
-            torch.save(obj, file)
+            file.write(buffer.getbuffer())
     except DiskFullError as error:
         raise CheckpointError(f"checkpoint not saved: {error.strerror}; the files already "
                               "there are kept") from error
