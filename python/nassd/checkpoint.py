@@ -218,8 +218,16 @@ def model_from_checkpoint(ckpt: dict, ops: str = "fused", checkpoint_activations
     except RuntimeError as error:
         raise CheckpointError(f"checkpoint {path}: weights do not fit the model of its own "
                               f"config ({str(error).splitlines()[0]})") from error
-    for name, value in model.state_dict().items():
-        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            raise CheckpointError(f"checkpoint {path} holds non-finite weights ({name}): the run "
-                                  "that wrote it diverged; use an earlier checkpoint")
+    bad = nonfinite_entry(model.state_dict())
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} holds non-finite weights ({bad}): the run "
+                              "that wrote it diverged; use an earlier checkpoint")
     return model.eval(), config
+
+
+def nonfinite_entry(state_dict: dict) -> Optional[str]:
+    """The name of the first floating-point tensor of a state dict holding NaN or inf, or None."""
+    for name, value in state_dict.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            return name
+    return None

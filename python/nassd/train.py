@@ -38,7 +38,8 @@ import torch
 from tqdm import tqdm
 
 from .checkpoint import (CheckpointManager, capture_rng_state, latest_checkpoint,
-                         load_checkpoint, newest_intact_checkpoint, restore_rng_state)
+                         load_checkpoint, newest_intact_checkpoint, nonfinite_entry,
+                         restore_rng_state)
 from .config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides, config_from_dict,
                      load_config, parse_set_option, parse_size, save_config)
 from .datasets import AugmentedDataset, ResizedDataset, SampleStream, build_dataset
@@ -244,16 +245,9 @@ class _Trainer:
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None,
                 "rng": rng if rng is not None else capture_rng_state()}
 
-    def _nonfinite_weights(self) -> Optional[str]:
-        """The first parameter or buffer holding NaN or inf, or None."""
-        for name, value in self.model.state_dict().items():
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                return name
-        return None
-
     def _save(self, manager: CheckpointManager, step: int, metric: Optional[float],
               rng: Optional[dict] = None) -> Path:
-        bad = self._nonfinite_weights()
+        bad = nonfinite_entry(self.model.state_dict())
         if bad is not None:
             raise NonFiniteLossError(f"the weights are non-finite at step {step} ({bad}): "
                                      "they are not saved; the last checkpoint written is kept")
