@@ -33,8 +33,9 @@ def test_evaluate_writes_table_json_and_csv(trained, tmp_path, capsys):
     data_dir, checkpoint = trained
     assert run_cli("evaluate", "--checkpoint", checkpoint, "--data", f"synthetic={data_dir}",
                    "--ops", "reference", "--out-dir", tmp_path, "--no-progress",
-                   "--size", "32x48", "--batch-size", 2) == 0
+                   "--size", "32x48", "--batch-size", 2, "--pictures", 1) == 0
     out = capsys.readouterr().out
+    assert [p.name for p in (tmp_path / "pictures").iterdir()] == ["synthetic_000.png"]
     assert "abs_rel" in out and "n_mean" in out
     results = json.loads((tmp_path / "metrics.json").read_text())["results"]["synthetic"]
     assert {"all", "planar", "textureless"} <= set(results)
@@ -69,8 +70,11 @@ def test_infer_from_scene_and_from_files(trained, tmp_path, capsys):
         np.savetxt(poses[-1], relative_pose(scene.poses[j], scene.poses[1]))
     assert run_cli("infer", "--checkpoint", checkpoint, "--ref", scene.images[1],
                    "--src", scene.images[0], scene.images[2], "--K", tmp_path / "K.txt",
-                   "--poses", *poses, "--ops", "reference", "--out-dir", tmp_path / "b") == 0
+                   "--poses", *poses, "--ops", "reference", "--out-dir", tmp_path / "b",
+                   "--figure-format", "svg") == 0
     np.testing.assert_allclose(np.load(tmp_path / "b" / "depth.npy"), depth, rtol=1e-4)
+    for name in ("depth.svg", "normal.svg", "confidence.svg"):
+        assert (tmp_path / "b" / name).read_bytes().startswith(b"<?xml"), name
 
 
 def test_infer_without_checkpoint_fails_clearly(capsys):
@@ -107,6 +111,9 @@ def test_demo_with_a_tiny_budget(tmp_path, capsys):
     assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])
     assert (tmp_path / "pictures" / "synthetic_000.png").is_file()
     assert (tmp_path / "viz" / "overview.png").is_file()
+    assert f"Summary figure (input, ground truth, untrained and trained prediction, metrics): " \
+           f"{tmp_path / 'summary.png'}" in out
+    assert (tmp_path / "summary.png").stat().st_size > 0
 
 
 def test_bench_runs_the_scripts_or_says_where_they_are(tmp_path, monkeypatch, capfd):

@@ -3,8 +3,10 @@
 The whole pipeline in a few minutes on a CPU: it writes random synthetic rooms (exact depth,
 normals and poses), scores the untrained model on the held-out scenes (and on a DeMoN folder
 with ``--demon-dir``), trains a narrow MVDNet for the time budget, scores it again, and writes
-``metrics.json`` (untrained and trained, side by side), ``pictures/`` (per test image:
-reference, depth, normals, error) and ``viz/`` (the diagnostics of ``nassd viz``).
+``metrics.json`` (untrained and trained, side by side), ``summary.png`` (one test image: input,
+ground truth, the untrained and the trained prediction, and the metrics table), ``pictures/``
+(per test image: reference, depth, normals, error) and ``viz/`` (the diagnostics of
+``nassd viz``).
 
 The model is the full architecture with small widths (feature_base 8, 32 planes) and a learning
 rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
@@ -26,8 +28,9 @@ from .config import TrainConfig, apply_overrides, parse_size
 from .data import write_synthetic_dataset
 from .datasets import ResizedDataset, build_dataset
 from .distributed import choose_device
-from .evaluate import EvalReport, evaluate_model, format_table, write_report
-from .pictures import colorize, depth_picture, image_picture, prediction_overview, save_png
+from .evaluate import (EvalReport, evaluate_model, format_table, picture_writer, run_model,
+                       to_device, write_report)
+from .pictures import add_format_option, save_figure, summary_figure
 from .train import build_model, train
 from .viz import draw_all
 
@@ -56,26 +59,6 @@ def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int) -> 
         return
     write_synthetic_dataset(data_dir, scenes, 3, size[0], size[1], seed, test_fraction=0.25)
     marker.write_text(json.dumps(wanted))
-
-
-def sample_pictures(out_dir: Path, name: str, limit: int):
-    """An ``on_prediction`` callback writing one picture tile per image (the first ``limit``)."""
-
-    def draw(i: int, sample: dict, output) -> None:
-        if i >= limit:
-            return
-        gt, depth = sample["depth"][0], output.final_depth[0, 0].float().cpu()
-        valid = gt > 0
-        vmin = float(gt[valid].min()) if valid.any() else None
-        vmax = float(gt[valid].max()) if valid.any() else None
-        error = torch.where(valid, (depth - gt).abs() / gt.clamp_min(1e-6), torch.nan)
-        pictures = [image_picture(sample["ref_image"]), depth_picture(gt, vmin, vmax, valid),
-                    depth_picture(depth, vmin, vmax), colorize(error, 0.0, 0.3)]
-        captions = ["reference", "GT depth", "predicted depth", "rel. error 0-30%"]
-        save_png(out_dir / f"{name}_{i:03d}.png",
-                 prediction_overview(pictures, captions, output, sample, scale=2))
-
-    return draw
 
 
 def comparison(untrained: dict[str, EvalReport], trained: dict[str, EvalReport]) -> str:
@@ -110,6 +93,7 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--demon-dir", type=Path,
                         help="also evaluate on this DeMoN-layout folder, resized to --size")
     parser.add_argument("--pictures", type=int, default=4, help="pictures per data set")
+    add_format_option(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
@@ -140,14 +124,18 @@ def run_demo(args: argparse.Namespace) -> int:
     def evaluate_all(model, label: str, draw: bool) -> dict[str, EvalReport]:
         reports = {}
         for name, dataset in datasets.items():
-            callback = (sample_pictures(out_dir / "pictures", name, args.pictures)
-                        if draw else None)
+            callback = (picture_writer(out_dir / "pictures", name, args.pictures,
+                                       args.figure_format) if draw else None)
             reports[name] = evaluate_model(model, dataset, device, depth_range, progress=progress,
                                            desc=f"{label} {name}", on_prediction=callback,
                                            batch_size=4)
         return reports
 
     untrained_model = build_model(config).to(device)
+    shown = datasets["synthetic"][0]  # the summary figure's image
+    shown_batch = to_device({k: v[None] for k, v in shown.items()
+                             if isinstance(v, torch.Tensor)}, device)
+    before = run_model(untrained_model.eval(), shown_batch)
     eval_start = time.perf_counter()
     untrained = evaluate_all(untrained_model, "untrained", draw=False)
     eval_seconds = time.perf_counter() - eval_start
@@ -161,7 +149,13 @@ def run_demo(args: argparse.Namespace) -> int:
     model, _ = model_from_checkpoint(load_checkpoint(result.checkpoint), ops=args.ops,
                                      path=result.checkpoint)
     trained = evaluate_all(model.to(device), "trained", draw=True)
-    draw_all(model, datasets["synthetic"][0], out_dir / "viz", device, args.ops)
+    draw_all(model, shown, out_dir / "viz", device, args.ops, fmt=args.figure_format)
+    summary = save_figure(summary_figure(
+        shown, before, run_model(model, shown_batch),
+        {f"{name} {state}": reports[name].summary.get("all", {})
+         for name in trained for state, reports in (("untrained", untrained),
+                                                    ("trained", trained))}),
+        out_dir / "summary", args.figure_format)
 
     print(f"\ntrained {result.step} steps (batch {config.data.batch_size}); "
           f"first loss {result.losses[0]:.3f}, last {result.losses[-1]:.3f}\n")
@@ -180,4 +174,6 @@ def run_demo(args: argparse.Namespace) -> int:
         "improved": verdicts, "checkpoint": str(result.checkpoint), "device": str(device)})
     print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
           f"{out_dir / 'pictures'}; checkpoint: {result.checkpoint}")
+    print(f"Summary figure (input, ground truth, untrained and trained prediction, metrics): "
+          f"{summary}")
     return 0

@@ -4,7 +4,9 @@ Per image, the depth is scored where the ground truth lies in the model's sweep 
 ``[mindepth, D * mindepth]`` (DPSNet's protocol), normals where the ground truth has a normal,
 and for rectified stereo (SceneFlow, KITTI) the disparity ``f b / z`` too. Where a sample has
 region labels, every metric is also computed on its planar and its textureless pixels.
-Results: a printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``.
+Results: a printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``;
+with ``--pictures N``, ``pictures/<data set>_NNN.png``: each of the first N images' depth,
+error and normal maps.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from .config import parse_size
 from .data import LABEL_PLANAR, LABEL_TEXTURELESS
 from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
                       depth_metrics, disparity_metrics, normal_angles, normal_metrics)
+from .pictures import add_format_option, prediction_figure, save_figure
 from .precision import autocast
 
 REGIONS = {"planar": LABEL_PLANAR, "textureless": LABEL_TEXTURELESS}
@@ -129,6 +132,16 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
     return report
 
 
+def picture_writer(out_dir: Path, name: str, limit: int, fmt: str = "png"):
+    """An ``on_prediction`` callback writing the first ``limit`` images' prediction figures."""
+
+    def draw(i: int, sample: dict, output) -> None:
+        if i < limit:
+            save_figure(prediction_figure(sample, output), out_dir / f"{name}_{i:03d}", fmt)
+
+    return draw
+
+
 def format_table(results: dict[str, dict], keys: tuple[str, ...], title: str) -> str:
     """A text table of ``results[name][key]`` (name: "dataset/region" or a model name)."""
     present = [k for k in keys if any(k in v for v in results.values())]
@@ -208,6 +221,10 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, default=1,
                         help="images per forward pass (> 1 needs --size)")
     parser.add_argument("--out-dir", type=Path, default=Path("eval"), help="output folder")
+    parser.add_argument("--pictures", type=int, default=0, metavar="N",
+                        help="write the prediction figures of the first N images of each data "
+                             "set into OUT_DIR/pictures (default 0)")
+    add_format_option(parser)
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
@@ -237,7 +254,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                  args.size)
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size)
+                                batch_size=args.batch_size,
+                                on_prediction=picture_writer(args.out_dir / "pictures", label,
+                                                             args.pictures, args.figure_format))
         summaries[label], rows[label] = report.summary, report.rows
     print(format_report(flatten(summaries)))
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {

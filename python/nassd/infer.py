@@ -4,10 +4,13 @@ Inputs are either files — a reference image, source images, ``K`` as a 3x3 tex
 ``src_T_ref`` pose per source (4x4 or 3x4 text, ``X_src = R X_ref + t``) — or a DeMoN scene
 folder and a frame of it. Outputs (``--out-dir``)::
 
-    depth.npy / depth.png            (H, W) float32 metres / inverse-depth colour map
+    depth.npy / depth.png            (H, W) float32 metres / map with a colour bar in metres
     normal.npy / normal.png          (3, H, W) camera-frame unit normals / RGB of (x, -y, -z)
+                                     with its legend sphere
     confidence.npy / confidence.png  the largest plane probability per pixel, in [0, 1]
     points.ply                       coloured 3D points in reference-camera coordinates
+
+The ``.npy`` arrays are the results; the figures (PNG, or ``--figure-format``) are for looking.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from .data.sample import load_image
 from .datasets import network_size, resize_sample
 from .distributed import choose_device
 from .evaluate import run_model, to_device
-from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png
+from .pictures import (add_format_option, depth_panel, depth_range, map_figure, normal_panel,
+                       probability_panel, save_figure)
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
@@ -91,29 +95,30 @@ def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
 
 
 def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
-                  min_confidence: float = 0.0) -> dict[str, Path]:
+                  min_confidence: float = 0.0, fmt: str = "png") -> dict[str, Path]:
     """Write the files listed in the module docstring; returns them by name."""
     out_dir.mkdir(parents=True, exist_ok=True)
     depth = output.final_depth[0, 0].float().cpu().numpy()
-    files = {"depth.npy": depth, "depth.png": depth_picture(depth)}
-    if output.final_normal is not None:
-        normal = output.final_normal[0].float().cpu().numpy()
-        files["normal.npy"], files["normal.png"] = normal, normal_picture(normal)
     confidence = output.probability[0].float().amax(0).cpu().numpy()
-    files["confidence.npy"] = confidence
-    files["confidence.png"] = colorize(confidence, 0.0, 1.0)
+    arrays = {"depth": depth, "confidence": confidence}
+    figures = {"depth": map_figure(depth_panel, depth, depth_range(depth), title="depth"),
+               "confidence": map_figure(probability_panel, confidence, "confidence",
+                                        "largest plane probability")}
+    if output.final_normal is not None:
+        arrays["normal"] = output.final_normal[0].float().cpu().numpy()
+        figures["normal"] = map_figure(normal_panel, arrays["normal"], title="normals")
     written = {}
-    for name, value in files.items():
-        path = out_dir / name
-        if name.endswith(".npy"):
-            np.save(path, value.astype(np.float32))
-        else:
-            save_png(path, value)
-        written[name] = path
+    for name, value in arrays.items():
+        written[f"{name}.npy"] = out_dir / f"{name}.npy"
+        np.save(written[f"{name}.npy"], value.astype(np.float32))
+    for name, figure in figures.items():
+        path = save_figure(figure, out_dir / name, fmt)
+        written[path.name] = path
     keep = np.isfinite(depth) & (depth > 0) & (depth <= max_depth) & (confidence >= min_confidence)
     points = backproject(torch.from_numpy(depth).double()[None, None], sample["K"].double()[None])
     points = points[0].permute(1, 2, 0).numpy()[keep].astype(np.float32)
-    colors = image_picture(sample["ref_image"])[keep]
+    image = sample["ref_image"].permute(1, 2, 0).numpy()
+    colors = (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)[keep]
     write_ply(out_dir / "points.ply", points, colors)
     written["points.ply"] = out_dir / "points.ply"
     return written
@@ -140,6 +145,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="leave points under this confidence out of points.ply")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_infer"), help="output folder")
+    add_format_option(parser)
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
@@ -170,6 +176,7 @@ def run_infer(args: argparse.Namespace) -> int:
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
     output = run_model(model, batch, args.amp, return_probability=True)
     written = write_outputs(args.out_dir, sample, output,
-                            config.model.mindepth * config.model.num_planes, args.min_confidence)
+                            config.model.mindepth * config.model.num_planes, args.min_confidence,
+                            args.figure_format)
     print(f"wrote {', '.join(written)} to {args.out_dir}")
     return 0

@@ -1,26 +1,29 @@
-"""``nassd viz``: the paper's diagnostic pictures of one sample.
+"""``nassd viz``: the paper's diagnostic figures of one sample (PNG, or ``--figure-format``).
 
-- ``overview.png``: reference image, ground-truth and predicted depth, normals, |error|.
+- ``overview.png``: reference image, ground-truth and predicted depth, relative error, normals.
 - ``probability_offsets.png``: the plane-probability volume sliced relative to each pixel's
   ground-truth plane k*: the maps p_{k*+o}(u, v) for offsets o = -2..2 — a well-matched pixel is
   bright at o = 0 and dark elsewhere.
-- ``probability_row.png``: the volume along one image row (x across, plane index down), the
-  ground-truth plane of each column marked in white.
-- ``distributions.png``: the softmax distribution over planes at chosen pixels, with the
-  ground-truth plane (dashed red).
+- ``probability_row.png``: the volume along one image row (columns across, plane index down,
+  the planes' depths on the right axis), the ground-truth plane of each column and the
+  predicted depth marked.
+- ``distributions.png``: the softmax distribution over the planes at chosen pixels against the
+  planes' depths (plane index on the top axis), the ground truth and the prediction marked.
 - ``nnet_slices.png``: NNet's output on each of its D/8 depth slices before the slices are
-  summed and normalised into the normal map — each slice's direction (as a normal picture) and
-  magnitude (its share of the sum), showing which depth range decides the normal where.
-"""
+  summed and normalised into the normal map — each slice's direction (as a normal map) and
+  magnitude (its share of the sum), showing which depth range decides the normal where."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from matplotlib.figure import Figure
 
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .config import parse_size
@@ -28,8 +31,9 @@ from .datasets import ResizedDataset, build_dataset
 from .distributed import choose_device
 from .evaluate import parse_data_option, run_model, to_device
 from .models import voxel_coordinates
-from .pictures import (colorize, depth_picture, image_picture, line_plot, normal_picture,
-                       prediction_overview, save_png, tile)
+from .pictures import (PANEL_INCHES, add_format_option, inverse_depth_ticks, normal_panel,
+                       panel_grid, prediction_figure, probability_panel, save_figure,
+                       set_inverse_depth_scale, to_numpy)
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -71,69 +75,163 @@ def nnet_slice_outputs(model, batch: dict, ops: str) -> Optional[torch.Tensor]:
     return per_slice[0].permute(1, 0, 2, 3).float().cpu()
 
 
+def offsets_figure(maps: list, offsets: range, mask, vmax: float) -> Figure:
+    """The maps p_{k*+o}(u, v) of the plane-probability volume, one panel per offset ``o``,
+    on one colour scale from 0 to ``vmax``."""
+    height, width = maps[0].shape[-2:]
+    fig, axes = panel_grid(1, len(maps), height / width)
+    for ax, values, o in zip(axes.flat, maps, offsets):
+        probability_panel(ax, values, f"p at GT plane {o:+d}", mask=mask, vmax=vmax)
+    return fig
+
+
+def _plane_depth_axis(ax, mindepth: float, num_planes: int) -> None:
+    """A right axis beside the plane-index y axis, labelled with the planes' depths (m)."""
+    depths = inverse_depth_ticks(mindepth * num_planes / (num_planes - 1), mindepth * num_planes)
+    secondary = ax.secondary_yaxis("right")
+    secondary.set_yticks(plane_index(depths, mindepth, num_planes), [f"{d:.3g}" for d in depths])
+    secondary.set_ylabel("depth of the plane (m)")
+
+
+def _plane_index_axis(ax, mindepth: float, num_planes: int) -> None:
+    """A top axis above the depth x axis, labelled with the plane indices."""
+    planes = np.unique(np.linspace(1, num_planes - 1, 6).round())
+    secondary = ax.secondary_xaxis("top")
+    secondary.set_xticks(mindepth * num_planes / planes, [f"{k:.0f}" for k in planes])
+    secondary.set_xlabel("plane index k")
+
+
+def probability_row_figure(slab, row: int, gt_planes, predicted_planes, mindepth: float) -> Figure:
+    """The (D, W) probabilities of one image row, plane index down, GT and prediction marked.
+
+    ``gt_planes``/``predicted_planes``: (W,) fractional plane indices (NaN: no ground truth).
+    """
+    slab = to_numpy(slab)
+    num_planes, width = slab.shape
+    fig = Figure(figsize=(2 * PANEL_INCHES + 1.5, PANEL_INCHES + 0.8), layout="constrained")
+    ax = fig.subplots()
+    vmax = max(float(slab.max()), 1e-6)  # a diffuse distribution is dark on a 0-1 scale
+    image = ax.imshow(slab, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0,
+                      vmax=vmax, extent=(-0.5, width - 0.5, num_planes - 0.5, -0.5))
+    columns = np.arange(width)
+    ax.plot(columns, to_numpy(gt_planes), "o", color="white", markersize=3,
+            markeredgecolor="black", markeredgewidth=0.5, label="ground truth")
+    ax.plot(columns, to_numpy(predicted_planes), "-", color="red", linewidth=1.2,
+            label="prediction")
+    ax.set_xlabel("image column u (px)")
+    ax.set_ylabel("plane index k")
+    ax.set_title(f"plane probability along row v = {row}")
+    ax.legend(loc="lower right", fontsize=8)
+    _plane_depth_axis(ax, mindepth, num_planes)
+    bar = fig.colorbar(image, ax=ax, pad=0.02)
+    bar.set_label("probability (0 to the row's largest)\ncolour map viridis")
+    return fig
+
+
+def distributions_figure(curves: list, pixels: list, gt_depths: list, predicted_depths: list,
+                         mindepth: float) -> Figure:
+    """p(plane) over the planes' depths at each pixel, the plane index on the top axis.
+
+    ``curves``: (D,) distributions; ``gt_depths``: metres or None where there is no ground truth.
+    Plane 0 (at infinity) has no place on a depth axis: its probability is in the legend.
+    """
+    columns = min(2, len(curves))
+    rows = -(-len(curves) // columns)
+    fig = Figure(figsize=(4.8 * columns, 3.4 * rows), layout="constrained")
+    axes = fig.subplots(rows, columns, squeeze=False)
+    for ax in axes.flat[len(curves):]:
+        ax.set_axis_off()
+    for ax, curve, (u, v), gt, predicted in zip(axes.flat, curves, pixels, gt_depths,
+                                                predicted_depths):
+        curve = to_numpy(curve)
+        num_planes = len(curve)
+        k = np.arange(1, num_planes)
+        depths = mindepth * num_planes / k
+        ax.plot(depths, curve[1:], ".-", color="tab:blue",
+                label=f"p(plane), p(k=0, inf) = {curve[0]:.2f}")
+        if gt is not None:
+            ax.axvline(gt, color="tab:red", linestyle="--", label=f"ground truth {gt:.2f} m")
+        ax.axvline(predicted, color="black", linewidth=1, label=f"prediction {predicted:.2f} m")
+        set_inverse_depth_scale(ax, "x")
+        ax.set_xlim(depths[-1], depths[0])
+        ax.set_xticks(inverse_depth_ticks(depths[-1], depths[0]))
+        ax.xaxis.set_major_formatter("{x:.3g}")
+        ax.set_ylim(0, max(1e-3, float(curve.max())) * 1.1)
+        ax.set_xlabel("depth (m)")
+        ax.set_ylabel("probability")
+        ax.set_title(f"pixel u={u}, v={v}", fontsize=10)
+        _plane_index_axis(ax, mindepth, num_planes)
+        ax.legend(fontsize=7, loc="upper left")
+    return fig
+
+
+def nnet_slices_figure(directions, shares, num_planes: int, mindepth: float) -> Figure:
+    """Each NNet slice's direction (as a normal map) and share of the sum, one column a slice.
+
+    ``directions``: (S, 3, h, w) unit vectors; ``shares``: (S, h, w) in [0, 1].
+    """
+    count = len(directions)
+    height, width = directions.shape[-2:]
+    fig, axes = panel_grid(2, count, height / width)
+    per_slice = num_planes // count
+    for s in range(count):
+        first, last = s * per_slice, (s + 1) * per_slice - 1
+        far = "inf" if first == 0 else f"{mindepth * num_planes / first:.3g}"
+        span = f"slice {s}: planes {first}-{last}\n({far} to {mindepth * num_planes / last:.3g} m)"
+        normal_panel(axes[0, s], directions[s], title=f"{span}\ndirection",
+                     legend=s == count - 1)
+        probability_panel(axes[1, s], shares[s], f"slice {s}: share", "|slice| / sum of |slice|")
+    return fig
+
+
 def draw_all(model, sample: dict, out_dir: Path, device: torch.device, ops: str,
-             pixels: Optional[list[tuple[int, int]]] = None) -> list[Path]:
-    """Write the pictures of the module docstring for one sample; returns their paths."""
+             pixels: Optional[list[tuple[int, int]]] = None, fmt: str = "png") -> list[Path]:
+    """Write the figures of the module docstring for one sample; returns their paths."""
     mvdnet = model.mvdnet
     D, mindepth = mvdnet.num_planes, mvdnet.mindepth
     batch = to_device({k: v[None] for k, v in sample.items() if isinstance(v, torch.Tensor)},
                       device)
     output = run_model(model, batch, return_probability=True)
-    probability = output.probability[0].float().cpu()                   # (D, H, W)
-    depth = output.final_depth[0, 0].float().cpu()
+    output = dataclasses.replace(output, **{f.name: getattr(output, f.name).cpu()
+                                            for f in dataclasses.fields(output)
+                                            if getattr(output, f.name) is not None})
+    probability = output.probability[0].float()                         # (D, H, W)
+    depth = output.final_depth[0, 0].float()
     gt = sample["depth"][0].float()
     valid = torch.isfinite(gt) & (gt >= mindepth) & (gt <= mindepth * D)
     gt_plane = plane_index(gt.clamp_min(1e-6), mindepth, D)
-    zoom = max(1, 160 // gt.shape[1])  # small images are enlarged so captions fit
-    written = []
-
-    error = torch.where(valid, (depth - gt).abs(), torch.nan)
-    pictures = [image_picture(sample["ref_image"]),
-                depth_picture(gt, mask=valid), depth_picture(depth),
-                colorize(error, 0.0, float(gt[valid].mean()) * 0.2 if valid.any() else 1.0)]
-    captions = ["reference", "GT depth", "predicted depth", "|error| (0-20% mean)"]
-    written.append(save_png(out_dir / "overview.png",
-                            prediction_overview(pictures, captions, output, sample, scale=zoom)))
+    written = [save_figure(prediction_figure(sample, output), out_dir / "overview", fmt)]
 
     k_star = gt_plane.round().long().clamp(0, D - 1)
-    offsets = []
-    for o in range(-2, 3):
-        k = (k_star + o).clamp(0, D - 1)
-        offsets.append(colorize(probability.gather(0, k[None])[0], 0.0, 1.0, mask=valid))
-    written.append(save_png(out_dir / "probability_offsets.png",
-                            tile(offsets, [f"p at GT plane {o:+d}" for o in range(-2, 3)],
-                                 columns=5, scale=zoom)))
+    offsets = range(-2, 3)
+    maps = [probability.gather(0, (k_star + o).clamp(0, D - 1)[None])[0] for o in offsets]
+    vmax = max(float(torch.stack(maps)[:, valid].max()) if valid.any() else 1.0, 1e-6)
+    written.append(save_figure(offsets_figure(maps, offsets, valid, vmax),
+                               out_dir / "probability_offsets", fmt))
 
     row = gt.shape[0] // 2 if pixels is None else pixels[0][1]
-    slab = colorize(probability[:, row, :], 0.0, float(probability[:, row, :].max()))
-    columns = torch.nonzero(valid[row]).flatten()
-    planes = k_star[row, columns].clamp(0, D - 1)
-    slab[planes.numpy(), columns.numpy()] = 255
-    scale = max(1, 256 // max(D, 1))
-    written.append(save_png(out_dir / "probability_row.png",
-                            tile([slab], [f"row {row}: planes (down) x columns"], 1, scale)))
+    gt_row = torch.where(valid[row], gt_plane[row], torch.nan)
+    written.append(save_figure(
+        probability_row_figure(probability[:, row, :], row, gt_row,
+                               plane_index(depth[row], mindepth, D), mindepth),
+        out_dir / "probability_row", fmt))
 
     pixels = pixels or default_pixels(valid)
-    plots = []
     for u, v in pixels:
         if not (0 <= v < gt.shape[0] and 0 <= u < gt.shape[1]):
             raise ValueError(f"--pixel {u},{v} is outside the {gt.shape[1]}x{gt.shape[0]} image")
-        markers = [float(gt_plane[v, u])] if valid[v, u] else []
-        plots.append(line_plot([probability[:, v, u].tolist()], markers=markers,
-                               title=f"p(plane) at u={u} v={v}", xlabel="plane"))
-    written.append(save_png(out_dir / "distributions.png", tile(plots, columns=2)))
+    written.append(save_figure(distributions_figure(
+        [probability[:, v, u] for u, v in pixels], pixels,
+        [float(gt[v, u]) if valid[v, u] else None for u, v in pixels],
+        [float(depth[v, u]) for u, v in pixels], mindepth), out_dir / "distributions", fmt))
 
     slices = nnet_slice_outputs(model, batch, ops)
     if slices is not None:
         magnitude = slices.norm(dim=1)                                     # (S, h, w)
         share = magnitude / magnitude.sum(0, keepdim=True).clamp_min(1e-12)
-        pictures, captions = [], []
-        for s in range(slices.shape[0]):
-            direction = F.normalize(slices[s], dim=0)
-            pictures += [normal_picture(direction), colorize(share[s], 0.0, 1.0)]
-            captions += [f"slice {s} direction", f"slice {s} share"]
-        written.append(save_png(out_dir / "nnet_slices.png",
-                                tile(pictures, captions, columns=4, scale=4 * zoom)))
+        written.append(save_figure(
+            nnet_slices_figure(F.normalize(slices, dim=1), share, D, mindepth),
+            out_dir / "nnet_slices", fmt))
     return written
 
 
@@ -161,6 +259,7 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--pixel", type=parse_pixel, action="append",
                         help="U,V pixel for a distribution plot (repeatable)")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_viz"), help="output folder")
+    add_format_option(parser)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
@@ -178,6 +277,7 @@ def run_viz(args: argparse.Namespace) -> int:
     dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources), args.size)
     if not 0 <= args.index < len(dataset):
         raise ValueError(f"--index {args.index}: the data set has samples 0..{len(dataset) - 1}")
-    written = draw_all(model, dataset[args.index], args.out_dir, device, args.ops, args.pixel)
+    written = draw_all(model, dataset[args.index], args.out_dir, device, args.ops, args.pixel,
+                       args.figure_format)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
