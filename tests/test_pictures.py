@@ -178,6 +178,8 @@ def test_vector_formats_for_papers(fmt, magic, tmp_path):
     sample, output = prediction(0, 8, 12)
     path = save_figure(prediction_figure(sample, output), tmp_path / "p.png", fmt)
     assert path.name == f"p.{fmt}" and path.read_bytes().startswith(magic)
+    dotted = save_figure(prediction_figure(sample, output), tmp_path / "demon:v1.2_000", fmt)
+    assert dotted.name == f"demon:v1.2_000.{fmt}"
 
 
 def test_unknown_format_is_refused(tmp_path):

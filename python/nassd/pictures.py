@@ -53,11 +53,6 @@ def _negative_inverse(x):
         return -1.0 / x
 
 
-def set_inverse_depth_scale(ax, which: str = "x") -> None:
-    """The ``which`` axis of ``ax`` in metres, equal steps in inverse depth equally long."""
-    getattr(ax, f"set_{which}scale")("function", functions=(_negative_inverse, _negative_inverse))
-
-
 def inverse_depth_norm(vmin: float, vmax: float) -> FuncNorm:
     """Colours linear in inverse depth (as the planes are), the colour bar still in metres."""
     return FuncNorm((_negative_inverse, _negative_inverse), vmin=vmin, vmax=vmax)
@@ -261,10 +256,17 @@ def map_figure(draw, values, *args, **kwargs) -> Figure:
 
 
 def save_figure(fig: Figure, path: str | Path, fmt: str = "png") -> Path:
-    """Write ``fig`` as ``path`` with the suffix of ``fmt`` (png, pdf, svg), atomically."""
+    """Write ``fig`` as ``path`` with the suffix of ``fmt`` (png, pdf, svg), atomically.
+
+    A suffix of another figure format on ``path`` is replaced; any other is kept (a name may
+    hold dots).
+    """
     if fmt not in FORMATS:
         raise ValueError(f"figure format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    path = Path(path).with_suffix(f".{fmt}")
+    path = Path(path)
+    if path.suffix.lstrip(".") in FORMATS:
+        path = path.with_suffix("")
+    path = path.with_name(f"{path.name}.{fmt}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:

@@ -33,7 +33,7 @@ from .evaluate import parse_data_option, run_model, to_device
 from .models import voxel_coordinates
 from .pictures import (PANEL_INCHES, add_format_option, inverse_depth_ticks, normal_panel,
                        panel_grid, prediction_figure, probability_panel, save_figure,
-                       set_inverse_depth_scale, to_numpy)
+                       to_numpy)
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -89,16 +89,10 @@ def _plane_depth_axis(ax, mindepth: float, num_planes: int) -> None:
     """A right axis beside the plane-index y axis, labelled with the planes' depths (m)."""
     depths = inverse_depth_ticks(mindepth * num_planes / (num_planes - 1), mindepth * num_planes)
     secondary = ax.secondary_yaxis("right")
-    secondary.set_yticks(plane_index(depths, mindepth, num_planes), [f"{d:.3g}" for d in depths])
+    secondary.set_yticks([0.0, *plane_index(depths, mindepth, num_planes)],
+                         ["inf", *(f"{d:.3g}" for d in depths)])
     secondary.set_ylabel("depth of the plane (m)")
 
-
-def _plane_index_axis(ax, mindepth: float, num_planes: int) -> None:
-    """A top axis above the depth x axis, labelled with the plane indices."""
-    planes = np.unique(np.linspace(1, num_planes - 1, 6).round())
-    secondary = ax.secondary_xaxis("top")
-    secondary.set_xticks(mindepth * num_planes / planes, [f"{k:.0f}" for k in planes])
-    secondary.set_xlabel("plane index k")
 
 
 def probability_row_figure(slab, row: int, gt_planes, predicted_planes, mindepth: float) -> Figure:
@@ -130,10 +124,11 @@ def probability_row_figure(slab, row: int, gt_planes, predicted_planes, mindepth
 
 def distributions_figure(curves: list, pixels: list, gt_depths: list, predicted_depths: list,
                          mindepth: float) -> Figure:
-    """p(plane) over the planes' depths at each pixel, the plane index on the top axis.
+    """p(plane) against the planes' depths at each pixel, the plane index on the top axis.
 
     ``curves``: (D,) distributions; ``gt_depths``: metres or None where there is no ground truth.
-    Plane 0 (at infinity) has no place on a depth axis: its probability is in the legend.
+    The x axis is linear in inverse depth, as the planes are spaced (plane 0, at infinity, is at
+    its left end), and labelled in metres.
     """
     columns = min(2, len(curves))
     rows = -(-len(curves) // columns)
@@ -144,24 +139,23 @@ def distributions_figure(curves: list, pixels: list, gt_depths: list, predicted_
     for ax, curve, (u, v), gt, predicted in zip(axes.flat, curves, pixels, gt_depths,
                                                 predicted_depths):
         curve = to_numpy(curve)
-        num_planes = len(curve)
-        k = np.arange(1, num_planes)
-        depths = mindepth * num_planes / k
-        ax.plot(depths, curve[1:], ".-", color="tab:blue",
-                label=f"p(plane), p(k=0, inf) = {curve[0]:.2f}")
+        far = mindepth * len(curve)                       # plane k is at depth far / k
+        ax.plot(np.arange(len(curve)) / far, curve, ".-", color="tab:blue", label="p(plane)")
         if gt is not None:
-            ax.axvline(gt, color="tab:red", linestyle="--", label=f"ground truth {gt:.2f} m")
-        ax.axvline(predicted, color="black", linewidth=1, label=f"prediction {predicted:.2f} m")
-        set_inverse_depth_scale(ax, "x")
-        ax.set_xlim(depths[-1], depths[0])
-        ax.set_xticks(inverse_depth_ticks(depths[-1], depths[0]))
-        ax.xaxis.set_major_formatter("{x:.3g}")
-        ax.set_ylim(0, max(1e-3, float(curve.max())) * 1.1)
-        ax.set_xlabel("depth (m)")
+            ax.axvline(1 / gt, color="tab:red", linestyle="--", label=f"ground truth {gt:.2f} m")
+        ax.axvline(1 / predicted, color="black", linewidth=1,
+                   label=f"prediction {predicted:.2f} m")
+        depths = inverse_depth_ticks(far / (len(curve) - 1), far)
+        ax.set_xticks([0.0, *(1 / depths)], ["inf", *(f"{d:.3g}" for d in depths)])
+        ax.set_xlim(-0.5 / far, (len(curve) - 0.5) / far)
+        ax.set_ylim(0, max(1e-3, float(curve.max())) * 1.15)
+        ax.set_xlabel("depth (m), inverse-depth spacing")
         ax.set_ylabel("probability")
         ax.set_title(f"pixel u={u}, v={v}", fontsize=10)
-        _plane_index_axis(ax, mindepth, num_planes)
-        ax.legend(fontsize=7, loc="upper left")
+        # k = far / depth: linear in the x axis's inverse depth.
+        top = ax.secondary_xaxis("top", functions=(lambda x, f=far: x * f, lambda k, f=far: k / f))
+        top.set_xlabel("plane index k")
+        ax.legend(fontsize=7, loc="upper right")
     return fig
 
 
