@@ -102,8 +102,10 @@ def test_viz_draws_the_diagnostics(trained, tmp_path):
 
 
 def test_demo_with_a_tiny_budget(tmp_path, capsys):
+    # A budget that never binds: the 2 steps are the limit, however busy the machine.
     assert run_cli("demo", "--out-dir", tmp_path, "--steps", 2, "--scenes", 4, "--size",
-                   "32x48", "--ops", "reference", "--no-progress", "--pictures", 1) == 0
+                   "32x48", "--ops", "reference", "--no-progress", "--pictures", 1,
+                   "--budget-seconds", 3600) == 0
     out = capsys.readouterr().out
     assert "synthetic untrained" in out and "synthetic trained" in out
     report = json.loads((tmp_path / "metrics.json").read_text())
