@@ -124,6 +124,16 @@ def test_colour_bars_span_the_range_asked_for(fresh_seed):
     fig.canvas.draw()
     assert_bar_range(colour_bar(fig, "p"), 0.0, 1.0)
 
+    # viz: the offset maps share the scale asked for; a row's scale ends at its largest value.
+    p = probabilities(fresh_seed, 6, 9)
+    fig = offsets_figure(list(p[:5]), range(-2, 3), None, 0.4)
+    fig.canvas.draw()
+    assert_bar_range(colour_bar(fig, "p at GT plane +0"), 0.0, 0.4)
+    fig = probability_row_figure(p[:, 3], 3, torch.full((9,), torch.nan), torch.ones(9), MINDEPTH)
+    fig.canvas.draw()
+    assert_bar_range(colour_bar(fig, "plane probability along row v = 3"), 0.0,
+                     float(p[:, 3].max()))
+
     # The prediction figure's depth maps share the ground truth's range over its valid pixels.
     sample, output = prediction(fresh_seed, 9, 13)
     gt = sample["depth"][sample["depth"] > 0]

@@ -83,9 +83,10 @@ def memory_vs_resolution(result: dict) -> Figure:
             ax.plot([_pixels(r) for r in ok], [r[field] * scale for r in ok], "o-", color=color,
                     label=f"{setting} {dtype}")
             if failed:
+                statuses = ", ".join(sorted({r["status"] for r in failed}))
                 ax.plot([_pixels(r) for r in failed], [1.0] * len(failed), "x", color=color,
                         markersize=10, transform=ax.get_xaxis_transform(), clip_on=False,
-                        label=f"{setting} {dtype}: {', '.join(sorted({r['status'] for r in failed}))}")
+                        label=f"{setting} {dtype}: {statuses}")
     card = result.get("facts", {}).get("card", "unknown card")
     measured = sorted({round(_pixels(r), 3) for r in rows})
     for ax, ylabel in ((memory_ax, "peak GPU memory (GB)"), (time_ax, "training step (ms)")):

@@ -31,9 +31,9 @@ from .datasets import ResizedDataset, build_dataset
 from .distributed import choose_device
 from .evaluate import parse_data_option, run_model, to_device
 from .models import voxel_coordinates
-from .pictures import (PANEL_INCHES, add_format_option, inverse_depth_ticks, normal_panel,
-                       panel_grid, prediction_figure, probability_panel, save_figure,
-                       to_numpy)
+from .pictures import (PANEL_INCHES, PROBABILITY_CMAP, add_format_option, colormap,
+                       inverse_depth_ticks, normal_panel, panel_grid, prediction_figure,
+                       probability_panel, save_figure, to_numpy)
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -105,7 +105,8 @@ def probability_row_figure(slab, row: int, gt_planes, predicted_planes, mindepth
     fig = Figure(figsize=(2 * PANEL_INCHES + 1.5, PANEL_INCHES + 0.8), layout="constrained")
     ax = fig.subplots()
     vmax = max(float(slab.max()), 1e-6)  # a diffuse distribution is dark on a 0-1 scale
-    image = ax.imshow(slab, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0,
+    image = ax.imshow(slab, aspect="auto", interpolation="nearest",
+                      cmap=colormap(PROBABILITY_CMAP), vmin=0.0,
                       vmax=vmax, extent=(-0.5, width - 0.5, num_planes - 0.5, -0.5))
     columns = np.arange(width)
     ax.plot(columns, to_numpy(gt_planes), "o", color="white", markersize=3,
@@ -118,7 +119,7 @@ def probability_row_figure(slab, row: int, gt_planes, predicted_planes, mindepth
     ax.legend(loc="lower right", fontsize=8)
     _plane_depth_axis(ax, mindepth, num_planes)
     bar = fig.colorbar(image, ax=ax, pad=0.02)
-    bar.set_label("probability (0 to the row's largest)\ncolour map viridis")
+    bar.set_label(f"probability (0 to the row's largest)\ncolour map {PROBABILITY_CMAP}")
     return fig
 
 
