@@ -16,6 +16,8 @@ Data sets are predicted at their native resolution, padded to multiples of 4
 Aggregation over images: :mod:`nassd.metrics`. Where a sample has region labels, every metric is
 also computed on its planar and its textureless pixels. Results: a printed table,
 ``metrics.json`` (per data set and region) and ``per_image.csv``.
+With ``--pictures N``, ``pictures/<data set>_NNN.png``: each of the first N images' depth,
+error and normal maps.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from .data import LABEL_PLANAR, LABEL_TEXTURELESS
 from .data.geometry import valid_depth
 from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
                       depth_metrics, disparity_metrics, normal_angles, normal_metrics)
+from .pictures import add_format_option, prediction_figure, save_figure
 from .precision import autocast
 
 REGIONS = {"planar": LABEL_PLANAR, "textureless": LABEL_TEXTURELESS}
@@ -144,6 +147,16 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
     return report
 
 
+def picture_writer(out_dir: Path, name: str, limit: int, fmt: str = "png"):
+    """An ``on_prediction`` callback writing the first ``limit`` images' prediction figures."""
+
+    def draw(i: int, sample: dict, output) -> None:
+        if i < limit:
+            save_figure(prediction_figure(sample, output), out_dir / f"{name}_{i:03d}", fmt)
+
+    return draw
+
+
 def format_table(results: dict[str, dict], keys: tuple[str, ...], title: str) -> str:
     """A text table of ``results[name][key]`` (name: "dataset/region" or a model name)."""
     present = [k for k in keys if any(k in v for v in results.values())]
@@ -229,6 +242,10 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, default=1,
                         help="images per forward pass (> 1 needs --size)")
     parser.add_argument("--out-dir", type=Path, default=Path("eval"), help="output folder")
+    parser.add_argument("--pictures", type=int, default=0, metavar="N",
+                        help="write the prediction figures of the first N images of each data "
+                             "set into OUT_DIR/pictures (default 0)")
+    add_format_option(parser)
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
@@ -276,7 +293,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                  args.size)
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size)
+                                batch_size=args.batch_size,
+                                on_prediction=picture_writer(args.out_dir / "pictures", label,
+                                                             args.pictures, args.figure_format))
         if not report.summary.get("all", {}).get("images"):
             raise ValueError(f"--data {name}={path}: no image has ground truth to score "
                              f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "
