@@ -5,6 +5,7 @@ import numpy as np
 from data_helpers import angle_degrees, smooth_interior
 from nassd.data.commands import add_prepare_normals_parser, add_synth_parser
 from nassd.data.demon import DemonDataset
+from nassd.data.synthetic import write_synthetic_dataset
 
 
 def parser():
@@ -40,3 +41,14 @@ def test_synth_then_prepare_normals(tmp_path):
     interior = smooth_interior(sample["depth"], exact, window=5)
     assert interior.sum() > 1000
     assert angle_degrees(sample["normal"], exact)[interior].mean() < 1.0
+
+
+def test_synth_photo_textures_match_the_library(tmp_path):
+    args = parser().parse_args(["synth", str(tmp_path / "cli"), "--scenes", "1", "--views", "2",
+                                "--height", "48", "--width", "64", "--seed", "4",
+                                "--textures", "photo"])
+    args.func(args)
+    write_synthetic_dataset(tmp_path / "lib", 1, 2, 48, 64, seed=4, textures="photo")
+    for name in ("0000.png", "0001.npy", "poses.txt", "cam.txt"):
+        assert (tmp_path / "cli" / "scene_00000" / name).read_bytes() == \
+            (tmp_path / "lib" / "scene_00000" / name).read_bytes()

@@ -7,15 +7,21 @@ from nassd.data.demon import DemonDataset
 from nassd.data.geometry import backproject, is_rigid
 from nassd.data.normals import normals_from_depth
 from nassd.data.sample import LABEL_PLANAR, LABEL_TEXTURELESS
-from nassd.data.synthetic import write_synthetic_dataset
+from nassd.data.synthetic import TEXTURE_STYLES, write_synthetic_dataset
 
 H, W = 120, 160
 
 
+@pytest.fixture(scope="module", params=TEXTURE_STYLES)
+def textures(request):
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    write_synthetic_dataset(root, num_scenes=3, views_per_scene=3, height=H, width=W, seed=7)
+def root(tmp_path_factory, textures):
+    root = tmp_path_factory.mktemp(f"synth_{textures}")
+    write_synthetic_dataset(root, num_scenes=3, views_per_scene=3, height=H, width=W, seed=7,
+                            textures=textures)
     return root
 
 
@@ -25,7 +31,7 @@ def samples(root):
     return [dataset[i] for i in range(len(dataset))]
 
 
-def test_layout_and_formats(root):
+def test_layout_and_formats(root, textures):
     assert (root / "train.txt").read_text().split() == ["scene_00000", "scene_00001"]
     assert (root / "test.txt").read_text().split() == ["scene_00002"]
     scene = root / "scene_00000"
@@ -43,15 +49,21 @@ def test_layout_and_formats(root):
     assert poses.shape == (3, 12)
     for P in poses.reshape(3, 3, 4):
         assert is_rigid(np.vstack([P, [0, 0, 0, 1]]), atol=1e-9)
-    baselines = [np.linalg.norm(-P[:, :3].T @ P[:, 3] - (-poses[0].reshape(3, 4)[:, :3].T
-                                                          @ poses[0].reshape(3, 4)[:, 3]))
-                 for P in poses.reshape(3, 3, 4)[1:]]
-    assert all(0.1 <= b <= 0.35 + 1e-9 for b in baselines)
+    centers = np.stack([-P[:, :3].T @ P[:, 3] for P in poses.reshape(3, 3, 4)])
+    baselines = np.linalg.norm(centers[1:] - centers[0], axis=1)
+    if textures == "solid":                   # a rig around the first view
+        assert all(0.1 <= b <= 0.35 + 1e-9 for b in baselines)
+    else:                                     # a path of equal steps (DeMoN-like baselines)
+        assert 0.05 - 1e-9 <= baselines[0] <= 1.2 + 1e-9
+        assert baselines[1] == pytest.approx(2 * baselines[0])
 
 
-def test_deterministic_by_seed(root, tmp_path):
-    write_synthetic_dataset(tmp_path / "a", num_scenes=1, views_per_scene=3, height=H, width=W, seed=7)
-    write_synthetic_dataset(tmp_path / "b", num_scenes=1, views_per_scene=3, height=H, width=W, seed=8)
+def test_deterministic_by_seed(root, textures, tmp_path):
+    # two scenes in two processes give the files one process writes
+    write_synthetic_dataset(tmp_path / "a", num_scenes=2, views_per_scene=3, height=H, width=W,
+                            seed=7, textures=textures, workers=2 if textures == "photo" else 1)
+    write_synthetic_dataset(tmp_path / "b", num_scenes=1, views_per_scene=3, height=H, width=W,
+                            seed=8, textures=textures)
     for name in ("0000.png", "0001.npy", "poses.txt", "cam.txt"):
         assert (tmp_path / "a" / "scene_00000" / name).read_bytes() == \
             (root / "scene_00000" / name).read_bytes()
@@ -85,7 +97,7 @@ def test_normals_from_depth_match_the_exact_normals(samples):
     assert errors.mean() < 1.0
 
 
-def test_views_are_consistent_under_the_gt_warp(root):
+def test_views_are_consistent_under_the_gt_warp(root, textures):
     dataset = DemonDataset([root / f"scene_{k:05d}" for k in range(3)])
     for index in range(len(dataset)):
         s = dataset[index]
@@ -101,7 +113,8 @@ def test_views_are_consistent_under_the_gt_warp(root):
             seen_depth, _ = warp_to_reference(src_depth, s["depth"], s["K"], T)
             z = (T[:3, :3] @ points + T[:3, 3:])[2].reshape(H, W)
             visible = valid & ((seen_depth[0] - z).abs() < 0.01 * z)
-            assert visible.sum() > 0.85 * valid.sum()
+            # photographed scenes hold more objects and longer baselines: more occlusion
+            assert visible.sum() > (0.85 if textures == "solid" else 0.7) * valid.sum()
             # photometry: visible pixels line up; sharp texture edges leave some outliers
             error = (warped - s["ref_image"]).abs().amax(0)
             assert error[visible].median() < 0.01
@@ -110,6 +123,26 @@ def test_views_are_consistent_under_the_gt_warp(root):
             assert error[visible].mean() < 0.5 * unwarped[visible].mean()
 
 
+def test_photographs_carry_more_high_frequency_energy_than_solid_textures(tmp_path):
+    # Energy of the 3x3 Laplacian of the grey image over textured pixels, 6 views per style.
+    laplacian = torch.tensor([[0.0, 1, 0], [1, -4, 1], [0, 1, 0]])[None, None]
+    energy = {}
+    for style in TEXTURE_STYLES:
+        write_synthetic_dataset(tmp_path / style, num_scenes=2, views_per_scene=3, height=H,
+                                width=W, seed=11, textures=style)
+        dataset = DemonDataset([tmp_path / style / f"scene_{k:05d}" for k in range(2)])
+        values = []
+        for s in (dataset[i] for i in range(len(dataset))):
+            grey = s["ref_image"].mean(0)[None, None]
+            high = torch.nn.functional.conv2d(grey, laplacian)[0, 0]
+            textured = (s["labels"][0, 1:-1, 1:-1] & LABEL_TEXTURELESS) == 0
+            values.append(high[textured] ** 2)
+        energy[style] = float(torch.cat(values).mean())
+    assert energy["photo"] > 2 * energy["solid"], energy
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="views_per_scene"):
         write_synthetic_dataset("/nonexistent", num_scenes=1, views_per_scene=1)
+    with pytest.raises(ValueError, match="textures"):
+        write_synthetic_dataset("/nonexistent", num_scenes=1, textures="marble")

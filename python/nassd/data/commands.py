@@ -12,28 +12,36 @@ from .demon import read_scene
 from .io import read_npy
 from .normal_files import nas_normal_path, write_nas_normal
 from .normals import normals_from_depth
-from .synthetic import write_synthetic_dataset
+from .synthetic import TEXTURE_STYLES, write_synthetic_dataset
 
 
 def add_synth_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``synth OUT --scenes N [--views V --height H --width W --seed S]``."""
+    """Register ``synth OUT --scenes N [--views V --height H --width W --seed S
+    --textures solid|photo --workers N]``."""
     parser = subparsers.add_parser(
         "synth", help="write a synthetic dataset in the DeMoN layout",
-        description="Render random rooms of textured and textureless planes, boxes and spheres "
-                    "with exact depth, normals and poses, in the DeMoN layout.")
+        description="Render random scenes of textured and textureless planes, boxes and "
+                    "spheres with exact depth, normals and poses, in the DeMoN layout.")
     parser.add_argument("out", type=Path, help="output folder")
     parser.add_argument("--scenes", type=int, required=True, help="number of scenes")
     parser.add_argument("--views", type=int, default=3, help="views per scene (default 3)")
     parser.add_argument("--height", type=int, default=480, help="image height (default 480)")
     parser.add_argument("--width", type=int, default=640, help="image width (default 640)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--textures", choices=TEXTURE_STYLES, default="solid",
+                        help="solid: smooth solid textures in rooms (default; no extra "
+                             "package); photo: photographs (scikit-image's data images) on "
+                             "rooms and open scenes, DeMoN-like camera paths")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes rendering scenes (default 1; the files do not depend "
+                             "on it)")
     parser.set_defaults(func=run_synth)
     return parser
 
 
 def run_synth(args: argparse.Namespace) -> None:
     scenes = write_synthetic_dataset(args.out, args.scenes, args.views, args.height, args.width,
-                                     args.seed)
+                                     args.seed, textures=args.textures, workers=args.workers)
     print(f"wrote {len(scenes)} scenes of {args.views} views to {args.out}")
 
 

@@ -18,6 +18,8 @@ Files written under ``out_dir`` (read back by demon.DemonDataset)::
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +118,8 @@ def look_at(center: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.nda
     return P
 
 
-def _free(scene: Scene, point: np.ndarray, margin: float) -> bool:
+def free_space(scene: Scene, point: np.ndarray, margin: float) -> bool:
+    """Whether ``point`` is inside the room and ``margin`` metres clear of every object."""
     inside_room = ((point > margin) & (point < scene.room.size - margin)).all()
     return bool(inside_room and not any(o.contains(point, margin) for o in scene.objects))
 
@@ -142,7 +145,7 @@ def random_views(scene: Scene, rng: np.random.Generator, K: np.ndarray, views: i
                 offset = rng.normal(size=3)
                 offset *= rng.uniform(0.1, 0.35) / np.linalg.norm(offset)
             center = start + offset
-            if not _free(scene, center, 0.3):
+            if not free_space(scene, center, 0.3):
                 break
             P = look_at(center, target + rng.uniform(-0.2, 0.2, 3), rng.uniform(-0.05, 0.05))
             frame = scene.render(K, P, height, width)
@@ -154,10 +157,58 @@ def random_views(scene: Scene, rng: np.random.Generator, K: np.ndarray, views: i
     raise RuntimeError(f"no valid camera rig found in {attempts} attempts")
 
 
+TEXTURE_STYLES = ("solid", "photo")
+
+
+def scene_frames(seed: int, index: int, views: int, height: int, width: int,
+                 textures: str = "solid") -> tuple[np.ndarray, list[dict]]:
+    """Scene ``index`` of the data set of ``seed``: its K (3, 3) and rendered views.
+
+    ``textures`` "solid": rooms of solid textures, views 0.1-0.35 m around the first
+    (:func:`random_scene`, :func:`random_views`); "photo": photographed rooms and open scenes,
+    views along a camera path (synthetic_photo.py). Depends only on (seed, index).
+    """
+    if textures not in TEXTURE_STYLES:
+        raise ValueError(f"textures must be one of {', '.join(TEXTURE_STYLES)}, got {textures!r}")
+    rng = np.random.default_rng([seed, index])
+    if textures == "solid":
+        scene = random_scene(rng)
+        K = random_intrinsics(rng, height, width)
+        return K, random_views(scene, rng, K, views, height, width)
+    # imported here: synthetic_photo builds on this module's camera helpers
+    from .synthetic_photo import random_path_views, random_photo_scene
+
+    scene = random_photo_scene(rng)
+    K = random_intrinsics(rng, height, width)
+    return K, random_path_views(scene, rng, K, views, height, width)
+
+
+def _write_scene(out_dir: Path, index: int, seed: int, views: int, height: int, width: int,
+                 textures: str) -> str:
+    K, frames = scene_frames(seed, index, views, height, width, textures)
+    name = f"scene_{index:05d}"
+    scene_dir = out_dir / name
+    scene_dir.mkdir(exist_ok=True)
+    for i, frame in enumerate(frames):
+        stem = f"{i:04d}"
+        write_rgb(scene_dir / f"{stem}.png", frame["image"])
+        np.save(scene_dir / f"{stem}.npy", frame["depth"])
+        np.save(scene_dir / f"{stem}_labels.npy", frame["labels"])
+        write_nas_normal(nas_normal_path(scene_dir, stem), torch.from_numpy(frame["normal"]))
+    np.savetxt(scene_dir / "cam.txt", K)
+    np.savetxt(scene_dir / "poses.txt", np.stack([f["P"][:3].ravel() for f in frames]))
+    return name
+
+
 def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene: int = 3,
                             height: int = 480, width: int = 640, seed: int = 0,
-                            test_fraction: float = 0.2) -> list[Path]:
+                            test_fraction: float = 0.2, textures: str = "solid",
+                            workers: int = 1) -> list[Path]:
     """Write ``num_scenes`` random scenes of ``views_per_scene`` views in the layout above.
+
+    ``textures``: "solid" or "photo" (:func:`scene_frames`; "photo" needs scikit-image's data
+    images, textures.py). ``workers`` > 1 renders scenes in that many processes; the files do
+    not depend on it.
 
     Returns:
         The scene folders written, in order.
@@ -165,26 +216,21 @@ def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene:
     if num_scenes < 1 or views_per_scene < 2:
         raise ValueError(f"need num_scenes >= 1 and views_per_scene >= 2, "
                          f"got {num_scenes} and {views_per_scene}")
+    if textures not in TEXTURE_STYLES:
+        raise ValueError(f"textures must be one of {', '.join(TEXTURE_STYLES)}, got {textures!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = []
-    for k in range(num_scenes):
-        rng = np.random.default_rng([seed, k])
-        scene = random_scene(rng)
-        K = random_intrinsics(rng, height, width)
-        frames = random_views(scene, rng, K, views_per_scene, height, width)
-        name = f"scene_{k:05d}"
-        scene_dir = out_dir / name
-        scene_dir.mkdir(exist_ok=True)
-        for i, frame in enumerate(frames):
-            stem = f"{i:04d}"
-            write_rgb(scene_dir / f"{stem}.png", frame["image"])
-            np.save(scene_dir / f"{stem}.npy", frame["depth"])
-            np.save(scene_dir / f"{stem}_labels.npy", frame["labels"])
-            write_nas_normal(nas_normal_path(scene_dir, stem), torch.from_numpy(frame["normal"]))
-        np.savetxt(scene_dir / "cam.txt", K)
-        np.savetxt(scene_dir / "poses.txt", np.stack([f["P"][:3].ravel() for f in frames]))
-        names.append(name)
+    jobs = [(out_dir, k, seed, views_per_scene, height, width, textures)
+            for k in range(num_scenes)]
+    if workers == 1:
+        names = [_write_scene(*job) for job in jobs]
+    else:
+        # spawn: a forked copy of a process holding torch's thread pools can deadlock
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, num_scenes), mp_context=context) as pool:
+            names = list(pool.map(_write_scene, *zip(*jobs)))
     tests = min(max(1, round(num_scenes * test_fraction)), num_scenes - 1) if num_scenes > 1 else 1
     train = names[:num_scenes - tests] if num_scenes > 1 else names
     (out_dir / "train.txt").write_text("".join(f"{n}\n" for n in train))

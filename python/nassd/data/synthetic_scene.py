@@ -2,10 +2,12 @@
 
 A scene is a list of primitives (the room's six inner walls, oriented boxes, spheres). Each
 primitive gives its ray distances (``distance``) and, at the hit points, the outward (room:
-inward) normal, texture coordinates in its own frame and a surface index (``surface_at``).
-Textures are solid (functions of the 3D point in the primitive's frame), so they carry no
-seams and look the same from every view; shading is Lambertian under a directional light,
-which is view-independent, so the views of a scene are photometrically consistent.
+inward) normal, texture coordinates in its own frame, a surface index and the axis of its frame
+nearest to the normal (``surface_at``). Textures are functions of the surface point: solid ones
+of the 3D point in the primitive's frame (no seams), photographs (textures.py) of the two
+coordinates across the normal axis (planar mapping: exact on planes, a cube mapping on
+spheres). Shading is Lambertian under a directional light, which is view-independent, so the
+views of a scene are photometrically consistent.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .textures import sample_photo
 
 _EPS = 1e-9
 
@@ -34,18 +38,29 @@ def _argmax3(a: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Texture:
-    """A deterministic solid texture. ``kind`` is ``"constant"`` (textureless), ``"sinusoids"``,
-    ``"checker"`` or ``"noise"``; ``colors`` (k, 3) in [0, 1]; ``params`` depend on the kind."""
+    """A deterministic texture. ``kind`` is ``"constant"`` (textureless), ``"sinusoids"``,
+    ``"checker"``, ``"noise"`` (solid) or ``"photo"`` (planar); ``colors`` (k, 3) in [0, 1];
+    ``params`` depend on the kind."""
 
     kind: str
     colors: np.ndarray
     params: dict = field(default_factory=dict)
 
-    def albedo(self, coords: np.ndarray) -> np.ndarray:
-        """(M, 3) texture coordinates in metres -> (M, 3) RGB albedo."""
+    def albedo(self, coords: np.ndarray, axis: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """Albedo at surface points.
+
+        Args:
+            coords: (M, 3) texture coordinates in metres. axis: (M,) the normal's axis of the
+                primitive frame (planar mapping). footprint: (M,) metres of surface one pixel
+                covers (the mip level of photographs).
+        Returns:
+            (M, 3) RGB albedo.
+        """
         base = np.broadcast_to(self.colors[0], coords.shape).copy()
         if self.kind == "constant":
             return base
+        if self.kind == "photo":
+            return self._photo(coords, axis, footprint)
         if self.kind == "sinusoids":
             # sum_k a_k sin(2 pi f_k (w_k . p) + phi_k) c_k, w_k unit directions
             p = self.params
@@ -61,6 +76,27 @@ class Texture:
                         for octave, weight in enumerate((0.5, 0.3, 0.2)))
             return base + (value[:, None] - 0.5) * 2.0 * (self.colors[1] - base)
         raise ValueError(f"unknown texture kind {self.kind!r}")
+
+    def _photo(self, coords: np.ndarray, axis: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        # Planar coordinates (s, t): the two frame axes after the normal's, rotated by the
+        # texture's angle and shifted; a texel covers params["texel"] metres.
+        p = self.params
+        rows = np.arange(len(coords))
+        s = coords[rows, (axis + 1) % 3]
+        t = coords[rows, (axis + 2) % 3]
+        c, n = np.cos(p["angle"]), np.sin(p["angle"])
+        s, t = c * s - n * t + p["offset"][0], n * s + c * t + p["offset"][1]
+        level = np.log2(np.maximum(footprint / p["texel"], 1e-9))
+        color = sample_photo(p["photo"], p["crop"], s / p["texel"], t / p["texel"], level)
+        # colour jitter: saturation about the grey value, then a per-channel gain
+        gray = color @ np.array([0.299, 0.587, 0.114])
+        color = (gray[:, None] + p["saturation"] * (color - gray[:, None])) * self.colors[0]
+        # high-frequency detail: a second photo's grey value at a finer scale, multiplied in
+        detail = sample_photo(p["detail"], p["detail_crop"], s / p["detail_texel"],
+                              t / p["detail_texel"],
+                              np.log2(np.maximum(footprint / p["detail_texel"], 1e-9)))
+        detail = detail @ np.array([0.299, 0.587, 0.114])
+        return color * (1 + p["detail_amount"] * 2 * (detail[:, None] - 0.5))
 
 
 def _value_noise(coords: np.ndarray, seed: int) -> np.ndarray:
@@ -109,7 +145,7 @@ class Room:
         axis, upper = nearest % 3, nearest // 3
         normal = np.zeros_like(points)
         normal[np.arange(len(points)), axis] = np.where(upper == 1, -1.0, 1.0)
-        return normal, points, 2 * axis + upper
+        return normal, points, 2 * axis + upper, axis
 
 
 @dataclass
@@ -138,7 +174,7 @@ class Box:
         normal_local = np.zeros_like(local)
         rows = np.arange(len(points))
         normal_local[rows, axis] = np.sign(local[rows, axis])
-        return normal_local @ self.rotation.T, local, np.zeros(len(points), np.int64)
+        return normal_local @ self.rotation.T, local, np.zeros(len(points), np.int64), axis
 
     def contains(self, point: np.ndarray, margin: float) -> bool:
         return bool((np.abs(self.rotation.T @ (point - self.center)) < self.half + margin).all())
@@ -164,7 +200,8 @@ class Sphere:
 
     def surface_at(self, points: np.ndarray):
         local = points - self.center
-        return local / self.radius, local, np.zeros(len(points), np.int64)
+        return (local / self.radius, local, np.zeros(len(points), np.int64),
+                _argmax3(np.abs(local)))
 
     def contains(self, point: np.ndarray, margin: float) -> bool:
         return bool(np.linalg.norm(point - self.center) < self.radius + margin)
@@ -178,10 +215,26 @@ class Scene:
     objects: list
     light: np.ndarray
     ambient: float = 0.4
+    layout: str = "room"                  # "room" or "open" (synthetic_photo.py)
 
     @property
     def primitives(self) -> list:
         return [self.room, *self.objects]
+
+    def depth(self, K: np.ndarray, P: np.ndarray, height: int, width: int) -> np.ndarray:
+        """The (H, W) float64 z-depth of one view alone (no shading): a cheap visibility test."""
+        return self._cast(K, P, height, width)[3].reshape(height, width)
+
+    def _cast(self, K: np.ndarray, P: np.ndarray, height: int, width: int):
+        """Camera origin, world rays with camera z = 1, nearest primitive and z-depth per pixel."""
+        R, t = P[:3, :3], P[:3, 3]
+        origin = -R.T @ t
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1) @ np.linalg.inv(K).T
+        dirs = rays @ R                       # R^T ray: camera-frame rays with z = 1, in world
+        distances = np.stack([p.distance(origin, dirs) for p in self.primitives])
+        winner = distances.argmin(axis=0)
+        return origin, dirs, winner, distances[winner, np.arange(len(dirs))]
 
     def render(self, K: np.ndarray, P: np.ndarray, height: int, width: int) -> dict:
         """Ray cast one view through every pixel centre.
@@ -193,14 +246,9 @@ class Scene:
             float32 camera-frame unit normals facing the camera, ``labels`` (H, W) uint8 flags
             (1 planar, 2 textureless).
         """
-        R, t = P[:3, :3], P[:3, 3]
-        origin = -R.T @ t
-        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-        rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1) @ np.linalg.inv(K).T
-        dirs = rays @ R                       # R^T ray: camera-frame rays with z = 1, in world
-        distances = np.stack([p.distance(origin, dirs) for p in self.primitives])
-        winner = distances.argmin(axis=0)
-        depth = distances[winner, np.arange(len(dirs))]   # z-depth: the rays have z = 1
+        origin, dirs, winner, depth = self._cast(K, P, height, width)
+        R = P[:3, :3]
+        focal = np.sqrt(K[0, 0] * K[1, 1])
 
         albedo = np.zeros((len(dirs), 3))
         normal = np.zeros((len(dirs), 3))
@@ -210,13 +258,18 @@ class Scene:
             if len(hit) == 0:
                 continue
             points = origin + depth[hit, None] * dirs[hit]
-            n, coords, surface = primitive.surface_at(points)
-            n = np.where(np.einsum("ij,ij->i", n, dirs[hit])[:, None] > 0, -n, n)
+            n, coords, surface, axis = primitive.surface_at(points)
+            facing = np.einsum("ij,ij->i", n, dirs[hit])
+            n = np.where(facing[:, None] > 0, -n, n)
             normal[hit] = n
             labels[hit] = 1 if primitive.planar else 0
+            # A pixel spans about z / f metres across the ray, stretched by 1 / sqrt(cos) on a
+            # slanted surface (the geometric mean of the two axes of its elliptic footprint).
+            cosine = np.abs(facing) / np.linalg.norm(dirs[hit], axis=1)
+            footprint = depth[hit] / focal / np.sqrt(np.maximum(cosine, 0.05))
             for s, texture in enumerate(primitive.textures):
                 on = surface == s
-                albedo[hit[on]] = texture.albedo(coords[on])
+                albedo[hit[on]] = texture.albedo(coords[on], axis[on], footprint[on])
                 if texture.kind == "constant":
                     labels[hit[on]] |= 2
         shade = self.ambient + (1 - self.ambient) * np.clip(normal @ self.light, 0.0, None)
