@@ -1,8 +1,10 @@
 """Packed checkpoints resume a run exactly; exported models load for inference."""
+import json
+
 import pytest
 import torch
 
-from cli_helpers import TINY_MODEL, write_tiny_data
+from cli_helpers import TINY_MODEL, run_cli, write_tiny_data
 from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, load_checkpoint,
                               model_from_checkpoint, save_atomic)
 from nassd.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
@@ -98,3 +100,17 @@ def test_exported_half_precision_model_runs_and_names_a_config_mismatch(data_dir
         export_model(source, tmp_path / "big.pt", max_bytes=1000)
     with pytest.raises(ValueError, match="dtype"):
         export_model(source, tmp_path / "x.pt", "int8")
+
+
+def test_infer_and_demo_run_an_exported_model(data_dir, tmp_path):
+    exported = export_model(untrained_checkpoint(data_dir, tmp_path / "source.pt"),
+                            tmp_path / "model.pt", "fp16", commit="abc123")
+    assert run_cli("infer", "--checkpoint", exported, "--scene", data_dir / "scene_00002",
+                   "--ops", "reference", "--device", "cpu", "--out-dir", tmp_path / "infer") == 0
+    assert (tmp_path / "infer" / "depth.npy").is_file()
+    assert run_cli("demo", "--pretrained", exported, "--out-dir", tmp_path / "demo", "--scenes", 4,
+                   "--size", "32x48", "--textures", "solid", "--ops", "reference",
+                   "--device", "cpu", "--no-progress", "--pictures", 1) == 0
+    report = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert report["pretrained"] and report["steps"] == 0
+    assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])

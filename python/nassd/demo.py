@@ -8,6 +8,11 @@ reference, depth, normals, error) and ``viz/`` (the diagnostics of ``nassd viz``
 
 The model is the full architecture with small widths (feature_base 8, 32 planes) and a learning
 rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
+
+``--pretrained MODEL`` skips training: it scores a trained model (a checkpoint or an exported
+model, compact_checkpoint.py) against the untrained model of the same configuration, at the
+model's training size and on photographic scenes unless ``--size`` / ``--textures`` say
+otherwise, and draws its pictures — what a trained model does, in seconds to a minute.
 """
 
 from __future__ import annotations
@@ -22,8 +27,9 @@ from typing import Optional
 import torch
 
 from .checkpoint import load_checkpoint, model_from_checkpoint
-from .config import TrainConfig, apply_overrides, parse_size
+from .config import TrainConfig, apply_overrides, config_from_dict, parse_size
 from .data import write_synthetic_dataset
+from .data.synthetic import TEXTURE_STYLES
 from .datasets import ResizedDataset, build_dataset
 from .distributed import choose_device
 from .evaluate import EvalReport, evaluate_model, format_table, write_report
@@ -48,13 +54,16 @@ def demo_config(data_dir: Path, out_dir: Path, steps: int, seed: int, device: st
         "log_every": 5, "ckpt_every": max(steps, 1), "keep_last": 1, "time_budget": time_budget})
 
 
-def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int) -> None:
+def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int,
+              textures: str = "solid") -> None:
     """Write the synthetic scenes unless the same ones are already there."""
     marker = data_dir / "demo_data.json"
-    wanted = {"scenes": scenes, "size": list(size), "seed": seed, "views": 3}
+    wanted = {"scenes": scenes, "size": list(size), "seed": seed, "views": 3,
+              "textures": textures}
     if marker.is_file() and json.loads(marker.read_text()) == wanted:
         return
-    write_synthetic_dataset(data_dir, scenes, 3, size[0], size[1], seed, test_fraction=0.25)
+    write_synthetic_dataset(data_dir, scenes, 3, size[0], size[1], seed, test_fraction=0.25,
+                            textures=textures)
     marker.write_text(json.dumps(wanted))
 
 
@@ -105,8 +114,14 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=100000,
                         help="most training steps (the budget usually stops it first)")
     parser.add_argument("--scenes", type=int, default=24, help="synthetic scenes (25%% test)")
-    parser.add_argument("--size", type=parse_size, default=(64, 96),
-                        help="image size HxW, multiples of 4 (default 64x96)")
+    parser.add_argument("--size", type=parse_size,
+                        help="image size HxW, multiples of 4 (default 64x96; with --pretrained "
+                             "the model's training crop)")
+    parser.add_argument("--textures", choices=TEXTURE_STYLES,
+                        help="synthetic texture style (default solid; with --pretrained photo)")
+    parser.add_argument("--pretrained", type=Path, metavar="MODEL",
+                        help="a trained checkpoint or exported model: score it instead of "
+                             "training one")
     parser.add_argument("--demon-dir", type=Path,
                         help="also evaluate on this DeMoN-layout folder, resized to --size")
     parser.add_argument("--pictures", type=int, default=4, help="pictures per data set")
@@ -122,20 +137,30 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
 def run_demo(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     out_dir, progress = args.out_dir, not args.no_progress
+    pretrained = None
+    if args.pretrained is not None:
+        pretrained = load_checkpoint(args.pretrained)
+        config = config_from_dict(pretrained["config"], f"{args.pretrained}: config")
+        size = args.size or tuple(config.data.crop or (240, 320))
+        textures = args.textures or "photo"
+        config = apply_overrides(config, {"device": args.device, "ops": args.ops})
+    else:
+        size, textures = args.size or (64, 96), args.textures or "solid"
     data_dir = out_dir / "data"
-    make_data(data_dir, args.scenes, args.size, args.seed)
+    make_data(data_dir, args.scenes, size, args.seed, textures)
     print(f"synthetic scenes in {data_dir} ({time.perf_counter() - start:.0f} s)")
     shutil.rmtree(out_dir / "run", ignore_errors=True)  # the demo's own run of last time
-    config = demo_config(data_dir, out_dir / "run", args.steps, args.seed, args.device,
-                         args.ops, None)
+    if pretrained is None:
+        config = demo_config(data_dir, out_dir / "run", args.steps, args.seed, args.device,
+                             args.ops, None)
     device = choose_device(args.device)
     mindepth = config.model.mindepth
     depth_range = (mindepth, mindepth * config.model.num_planes)
     datasets = {"synthetic": ResizedDataset(build_dataset("synthetic", data_dir, "test", 2),
-                                            tuple(args.size))}
+                                            tuple(size))}
     if args.demon_dir is not None:
         datasets["demon"] = ResizedDataset(build_dataset("demon", args.demon_dir, "test", None),
-                                           tuple(args.size))
+                                           tuple(size))
 
     def evaluate_all(model, label: str, draw: bool) -> dict[str, EvalReport]:
         reports = {}
@@ -151,20 +176,29 @@ def run_demo(args: argparse.Namespace) -> int:
     eval_start = time.perf_counter()
     untrained = evaluate_all(untrained_model, "untrained", draw=False)
     eval_seconds = time.perf_counter() - eval_start
-    # Keep time for the second evaluation (with pictures) and for loading the checkpoint.
-    budget = args.budget_seconds - (time.perf_counter() - start) - 1.5 * eval_seconds - 5
-    if budget <= 0:
-        raise ValueError(f"--budget-seconds {args.budget_seconds:g} leaves no time to train "
-                         f"(evaluation alone takes {eval_seconds:.0f} s)")
-    print(f"training for up to {budget:.0f} s ({args.steps} steps at most)")
-    result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
-    model, _ = model_from_checkpoint(load_checkpoint(result.checkpoint), ops=args.ops,
-                                     path=result.checkpoint)
+    if pretrained is None:
+        # Keep time for the second evaluation (with pictures) and for loading the checkpoint.
+        budget = args.budget_seconds - (time.perf_counter() - start) - 1.5 * eval_seconds - 5
+        if budget <= 0:
+            raise ValueError(f"--budget-seconds {args.budget_seconds:g} leaves no time to train "
+                             f"(evaluation alone takes {eval_seconds:.0f} s)")
+        print(f"training for up to {budget:.0f} s")
+        result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
+        checkpoint, steps = result.checkpoint, result.step
+        model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
+                                         path=checkpoint)
+    else:
+        checkpoint, steps = args.pretrained, int(pretrained["step"])
+        model, _ = model_from_checkpoint(pretrained, ops=args.ops, path=checkpoint)
     trained = evaluate_all(model.to(device), "trained", draw=True)
     draw_all(model, datasets["synthetic"][0], out_dir / "viz", device, args.ops)
 
-    print(f"\ntrained {result.step} steps (batch {config.data.batch_size}); "
-          f"first loss {result.losses[0]:.3f}, last {result.losses[-1]:.3f}\n")
+    if pretrained is None:
+        print(f"\ntrained {steps} steps (batch {config.data.batch_size}); "
+              f"first loss {result.losses[0]:.3f}, last {result.losses[-1]:.3f}\n")
+    else:
+        print(f"\npretrained model {checkpoint}: {steps} steps, commit "
+              f"{pretrained.get('commit') or 'unknown'}\n")
     print(comparison(untrained, trained))
     verdicts = {name: improved(untrained[name].summary.get("all", {}),
                                trained[name].summary.get("all", {})) for name in trained}
@@ -176,8 +210,9 @@ def run_demo(args: argparse.Namespace) -> int:
                                                             ("trained", trained))}
     rows = {f"{name}/trained": trained[name].rows for name in trained}
     json_path, _ = write_report(out_dir, summaries, rows, {
-        "steps": result.step, "seconds": time.perf_counter() - start,
-        "improved": verdicts, "checkpoint": str(result.checkpoint), "device": str(device)})
+        "steps": steps, "seconds": time.perf_counter() - start, "improved": verdicts,
+        "checkpoint": str(checkpoint), "pretrained": pretrained is not None,
+        "device": str(device)})
     print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
-          f"{out_dir / 'pictures'}; checkpoint: {result.checkpoint}")
+          f"{out_dir / 'pictures'}; checkpoint: {checkpoint}")
     return 0

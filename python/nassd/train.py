@@ -39,6 +39,7 @@ from .logging_utils import TrainLogger
 from .losses import NASLoss
 from .models import NASModel
 from .precision import autocast, grad_scaler
+from .progress import TrainProgress
 
 # Settings a resumed run may change; everything else comes from the checkpoint, so that the
 # continuation is the same run.
@@ -226,8 +227,8 @@ class _Trainer:
             save_config(config, self.out_dir / "config.yaml")
             manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
             logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
-        bar = tqdm(total=config.steps, initial=self.start_step, unit="step", desc="train",
-                   disable=not (main and self.progress), dynamic_ncols=True)
+        bar = TrainProgress(config.steps, self.start_step, config.time_budget,
+                            main and self.progress)
         batches = iter(self.loader)
         started = time.perf_counter()
         interval: list[float] = []
@@ -238,14 +239,14 @@ class _Trainer:
                 step_start = time.perf_counter()
                 terms = self._step(step, batches)
                 result.step = step
-                bar.update(step - bar.n)
                 if terms is None:
                     result.skipped += 1
+                    bar.update(step)
                 else:
                     result.losses.append(terms["total"])
                     interval.append(terms["total"])
-                    bar.set_postfix(loss=f"{terms['total']:.4f}",
-                                    lr=f"{self.scheduler.get_last_lr()[0]:.1e}")
+                    bar.update(step, loss=f"{terms['total']:.4f}",
+                               lr=f"{self.scheduler.get_last_lr()[0]:.1e}")
                 if main and terms is not None and (step % config.log_every == 0
                                                    or step == config.steps):
                     seconds = time.perf_counter() - step_start
