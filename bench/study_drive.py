@@ -24,6 +24,15 @@ Commands:
     python bench/study_drive.py next [--card h100]      each run's state and its next job
     python bench/study_drive.py collect RUN DIR         file a job's returned files (DIR)
     python bench/study_drive.py report [--card h100]    table + plots of what has run
+    python bench/study_drive.py ship RUN [--card h100]  export RUN's last checkpoint as the
+                                                        shipped model (models/, bf16, <= 16 MB)
+
+CPU check of the whole loop at a tiny size (about 2 minutes a job on 2 cores; results under
+/tmp so nothing is filed in the repo):
+    export PYTHONPATH=.:python STUDY_BUILD=0 STUDY_SIZE=32x48 STUDY_SCENES=6 STUDY_PLANES=8 \
+        STUDY_BATCH=2 STUDY_LOADERS=0 STUDY_DEVICE=cpu STUDY_CONFIG=tiny.yaml  # small widths
+    OUT=/tmp/j1 bash bench/study_job.sh b_seed0 b 0 6 3
+    python bench/study_drive.py --results /tmp/r collect b_seed0 /tmp/j1   # then job 2, c, ...
 """
 
 from __future__ import annotations
@@ -48,6 +57,7 @@ RUNS = {"a_seed0": ("a", 0), "a_seed1": ("a", 1), "b_seed0": ("b", 0), "b_seed1"
 STAGE2_FROM = {"c_seed0": "b_seed0"}        # (c) starts from this run's first checkpoint
 TOTAL = 3000
 JOB_STEPS = 1500
+SHIPPED = REPO / "models" / "nassd_synthetic_bf16.pt"    # tests/test_pretrained.py reads it
 
 
 def card_slug(card: str) -> str:
@@ -154,6 +164,22 @@ def cmd_collect(args) -> int:
     return 0
 
 
+def cmd_ship(args) -> int:
+    from nassd.compact_checkpoint import export_model, unpack_checkpoint
+
+    rows = results_of(args.results, args.card).get(args.run)
+    if not rows:
+        raise SystemExit(f"no results of {args.run} for card {args.card}")
+    carried = DEVICE_DATA / "study" / args.run
+    name = "model" if RUNS[args.run][0] == "c" else "checkpoint"
+    with tempfile.TemporaryDirectory() as tmp:
+        full = unpack_checkpoint(carried, Path(tmp) / "full.pt", name)
+        path = export_model(full, SHIPPED, "bf16", rows[-1]["commit"])
+    print(f"{path}: {path.stat().st_size / 1e6:.1f} MB, {args.run} at step {rows[-1]['steps']}, "
+          f"trained at commit {rows[-1]['commit']} on {rows[-1]['card']}")
+    return 0
+
+
 def read_rows(path: Path) -> list[dict]:
     with open(path, newline="") as file:
         return list(csv.DictReader(file))
@@ -246,12 +272,15 @@ def main(argv=None) -> int:
             command.add_argument("--total", type=int, default=TOTAL, help="steps of every run")
             command.add_argument("--job-steps", type=int, default=JOB_STEPS,
                                  help="most steps one job trains")
+    ship = sub.add_parser("ship", help="export a run as the shipped model")
+    ship.add_argument("run", choices=sorted(RUNS))
+    ship.add_argument("--card", default="h100")
     collect = sub.add_parser("collect", help="file a job's returned files")
     collect.add_argument("run", choices=sorted(RUNS))
     collect.add_argument("dir", help="the folder holding the job's returned files")
     args = parser.parse_args(argv)
     return {"prepare": cmd_prepare, "next": cmd_next, "collect": cmd_collect,
-            "report": cmd_report}[args.command](args)
+            "report": cmd_report, "ship": cmd_ship}[args.command](args)
 
 
 if __name__ == "__main__":
