@@ -19,6 +19,7 @@ import numpy as np
 from .textures import sample_photo
 
 _EPS = 1e-9
+_GREY = np.array([0.299, 0.587, 0.114])            # Rec. 601 luma weights
 
 
 # Reductions over the 3 columns of an (N, 3) array, written out: numpy's axis=1 reductions over
@@ -89,13 +90,13 @@ class Texture:
         level = np.log2(np.maximum(footprint / p["texel"], 1e-9))
         color = sample_photo(p["photo"], p["crop"], s / p["texel"], t / p["texel"], level)
         # colour jitter: saturation about the grey value, then a per-channel gain
-        gray = color @ np.array([0.299, 0.587, 0.114])
+        gray = color @ _GREY
         color = (gray[:, None] + p["saturation"] * (color - gray[:, None])) * self.colors[0]
         # high-frequency detail: a second photo's grey value at a finer scale, multiplied in
         detail = sample_photo(p["detail"], p["detail_crop"], s / p["detail_texel"],
                               t / p["detail_texel"],
                               np.log2(np.maximum(footprint / p["detail_texel"], 1e-9)))
-        detail = detail @ np.array([0.299, 0.587, 0.114])
+        detail = detail @ _GREY
         return color * (1 + p["detail_amount"] * 2 * (detail[:, None] - 0.5))
 
 
