@@ -49,6 +49,7 @@ from .logging_utils import TrainLogger
 from .losses import NASLoss, depth_mask
 from .models import NASModel
 from .precision import autocast, grad_scaler
+from .progress import TrainProgress
 
 # Settings a resumed run may change; everything else comes from the checkpoint, so that the
 # continuation is the same run.
@@ -310,8 +311,8 @@ class _Trainer:
             save_config(config, self.out_dir / "config.yaml")
             manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
             logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
-        bar = tqdm(total=config.steps, initial=self.start_step, unit="step", desc="train",
-                   disable=not (main and self.progress), dynamic_ncols=True)
+        bar = TrainProgress(config.steps, self.start_step, config.time_budget,
+                            main and self.progress)
         batches = iter(self.loader)
         started = time.perf_counter()
         interval: list[float] = []
@@ -324,9 +325,9 @@ class _Trainer:
                 terms = self._step(step, batches)
                 self.completed = result.step = step
                 self.rng_after_step = capture_rng_state()
-                bar.update(step - bar.n)
                 if terms is None:
                     result.skipped += 1
+                    bar.update(step)
                     consecutive_skips += 1
                     if consecutive_skips >= MAX_CONSECUTIVE_SKIPS:
                         raise NonFiniteLossError(
@@ -337,8 +338,8 @@ class _Trainer:
                     consecutive_skips = 0
                     result.losses.append(terms["total"])
                     interval.append(terms["total"])
-                    bar.set_postfix(loss=f"{terms['total']:.4f}",
-                                    lr=f"{self.scheduler.get_last_lr()[0]:.1e}")
+                    bar.update(step, loss=f"{terms['total']:.4f}",
+                               lr=f"{self.scheduler.get_last_lr()[0]:.1e}")
                 if main and terms is not None and (step % config.log_every == 0
                                                    or step == config.steps):
                     seconds = time.perf_counter() - step_start
