@@ -29,6 +29,7 @@ from .datasets import network_size, resize_sample
 from .distributed import choose_device
 from .evaluate import run_model, to_device
 from .pictures import colorize, depth_picture, image_picture, normal_picture, save_png
+from .ply import write_ply
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
@@ -71,23 +72,6 @@ def sample_from_scene(scene_dir: Path, ref_frame: int, src_frames: Optional[list
             "src_images": torch.stack([load_image(scene.images[j], size) for j in sources]),
             "K": torch.from_numpy(scene.K).float(),
             "src_T_ref": torch.from_numpy(np.stack(poses)).float()}
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Binary little-endian PLY of (N, 3) float32 points and (N, 3) uint8 colours."""
-    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    for i, axis in enumerate("xyz"):
-        vertex[axis] = points[:, i]
-    for i, channel in enumerate(("red", "green", "blue")):
-        vertex[channel] = colors[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with open(path, "wb") as file:
-        file.write(header.encode("ascii"))
-        file.write(vertex.tobytes())
 
 
 def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
