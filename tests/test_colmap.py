@@ -22,14 +22,14 @@ SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"
 
 
 def random_model(rng, count=4, size=(37, 53)):
-    """Cameras on a small arc looking at points around (0, 0, 5): K, poses, points, names."""
+    """Cameras near the origin looking at points around (0, 5, 0): K, poses, points, names."""
     height, width = size
     K = np.array([[rng.uniform(40, 60), 0, rng.uniform(20, 30)],
                   [0, rng.uniform(40, 60), rng.uniform(14, 22)], [0, 0, 1.0]])
-    poses = np.stack([look_at(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0]),
-                              np.array([0, 0, 5.0]) + rng.uniform(-0.3, 0.3, 3),
+    poses = np.stack([look_at(np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)]),
+                              np.array([0, 5.0, 0]) + rng.uniform(-0.3, 0.3, 3),
                               rng.uniform(-0.3, 0.3)) for _ in range(count)])
-    points = rng.uniform(-1.5, 1.5, (200, 3)) + [0, 0, 5]
+    points = rng.uniform(-1.5, 1.5, (200, 3)) + [0, 5, 0]
     return K, poses, points, [f"img_{i:02d}.png" for i in range(count)]
 
 

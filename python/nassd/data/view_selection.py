@@ -104,3 +104,51 @@ def points_from_depth(depth: torch.Tensor, K: torch.Tensor, max_points: int = 10
     points = points[:, ::step, ::step].reshape(3, -1).T
     mask = valid_depth(depth.reshape(height, width)[::step, ::step].reshape(-1))
     return points[mask]
+
+
+def covisibility_scores(points: torch.Tensor, poses: torch.Tensor,
+                        visibility: list[torch.Tensor], **weight_args) -> torch.Tensor:
+    """MVSNet's view-selection scores of every pair of views of a sparse (SfM) model.
+
+    ``score(i, j)`` sums :func:`baseline_angle_weight` of the triangulation angle over the
+    sparse points both views observe (MVSNet, Yao et al. 2018, §4.1): points seen together at a
+    useful baseline count, points seen by only one view do not.
+
+    Args:
+        points: (M, 3) points in world coordinates.
+        poses: (N, 4, 4) world-to-camera poses.
+        visibility: per view, an int64 tensor of the indices into ``points`` it observes.
+        weight_args: ``theta0``, ``sigma1``, ``sigma2`` of :func:`baseline_angle_weight`.
+    Returns:
+        (N, N) symmetric scores, 0 on the diagonal.
+    """
+    count = poses.shape[0]
+    if len(visibility) != count:
+        raise ValueError(f"visibility has {len(visibility)} entries for {count} poses")
+    points, poses = points.double(), poses.double()
+    seen = torch.zeros(count, points.shape[0], dtype=torch.bool)
+    for i, indices in enumerate(visibility):
+        seen[i, indices] = True
+    scores = torch.zeros(count, count, dtype=torch.float64)
+    for i in range(count):
+        for j in range(i + 1, count):
+            common = points[seen[i] & seen[j]]
+            in_i = common @ poses[i, :3, :3].T + poses[i, :3, 3]
+            angles = baseline_angles(in_i, poses[j] @ torch.linalg.inv(poses[i]))
+            scores[i, j] = scores[j, i] = baseline_angle_weight(angles, **weight_args).sum()
+    return scores
+
+
+def select_covisible_views(scores: torch.Tensor, num_views: int) -> torch.Tensor:
+    """(N, num_views) per view the indices of the best-scoring other views, best first.
+
+    Args:
+        scores: (N, N) pair scores, e.g. :func:`covisibility_scores`; equal scores keep index
+            order.
+    """
+    count = scores.shape[0]
+    if not 0 < num_views < count:
+        raise ValueError(f"cannot choose {num_views} source views for each of {count} views "
+                         f"(at most {count - 1})")
+    ranked = scores.clone().fill_diagonal_(-float("inf"))
+    return torch.sort(ranked, dim=1, descending=True, stable=True).indices[:, :num_views]
