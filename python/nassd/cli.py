@@ -1,4 +1,5 @@
-"""The ``nassd`` command line: demo, train, evaluate, infer, viz, bench, synth, prepare-normals.
+"""The ``nassd`` command line: demo, train, evaluate, infer, reconstruct, viz, bench, synth,
+prepare-normals.
 
 Each subcommand lives in its own module (``add_<name>_parser`` + ``run_<name>``); this file only
 assembles them and turns the errors a user can fix (a missing file, a bad setting, a corrupt
@@ -19,6 +20,7 @@ from .data.commands import add_prepare_normals_parser, add_synth_parser
 from .demo import add_demo_parser
 from .evaluate import add_evaluate_parser
 from .infer import add_infer_parser
+from .reconstruct import add_reconstruct_parser
 from .train import NonFiniteLossError, add_train_parser
 from .viz import add_viz_parser
 
@@ -34,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in (add_demo_parser, add_train_parser, add_evaluate_parser, add_infer_parser,
-                add_viz_parser, add_bench_parser, add_synth_parser, add_prepare_normals_parser):
+                add_viz_parser, add_bench_parser, add_synth_parser, add_prepare_normals_parser,
+                add_reconstruct_parser):
         add(subparsers)
     return parser
 

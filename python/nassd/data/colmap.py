@@ -288,3 +288,52 @@ def fit_size(height: int, width: int, max_side: int, multiple: int = 4) -> tuple
     scale = min(1.0, max_side / max(height, width))
     return (max(multiple, math.floor(height * scale) // multiple * multiple),
             max(multiple, math.floor(width * scale) // multiple * multiple))
+
+
+def load_views(views: ColmapViews, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every view's image at the network input ``size`` (H, W) and its intrinsics there.
+
+    Returns (N, 3, H, W) float32 images in [0, 1] (antialiased resizing) and (N, 3, 3) K.
+    """
+    from ..datasets import resize_sample
+    from .sample import load_image
+
+    images, K = [], []
+    for path, K_view in zip(views.image_paths, views.K):
+        image = load_image(path)
+        resized = resize_sample({"ref_image": image, "src_images": image[None][:0],
+                                 "K": torch.from_numpy(K_view).float()}, size)
+        images.append(resized["ref_image"])
+        K.append(resized["K"])
+    return torch.stack(images), torch.stack(K)
+
+
+def view_sample(views: ColmapViews, images: torch.Tensor, K: torch.Tensor, ref: int,
+                sources: list[int], mindepth: float,
+                percentiles=(1.0, 99.0)) -> tuple[dict, float]:
+    """The network input of view ``ref`` with its ``sources``, and the scene's scale in it.
+
+    SfM's scale is arbitrary and the network sweeps the fixed range ``[mindepth, D mindepth]``,
+    so the scene is scaled per view: its near depth (the low percentile of the view's sparse
+    points' depths, less 10%) is moved to ``mindepth`` by multiplying the translations by
+    ``scale = mindepth / near``; the planes then lie at ``near D / k`` in SfM units, uniform in
+    inverse depth, and a predicted depth is ``depth / scale`` in SfM units. Sources seen by other
+    cameras are resampled to the reference's intrinsics (:func:`resample_to_intrinsics`).
+
+    Args:
+        images, K: the output of :func:`load_views`.
+    Returns:
+        (sample dict of sample.py without ground truth, scale).
+    """
+    from .geometry import relative_pose
+
+    near, _ = depth_range(views, ref, percentiles)
+    scale = mindepth / (0.9 * near)
+    size = tuple(images.shape[-2:])
+    src_T_ref = torch.from_numpy(np.stack([relative_pose(views.poses[s], views.poses[ref])
+                                           for s in sources])).float()
+    src_T_ref[:, :3, 3] *= scale
+    src_images = torch.stack([resample_to_intrinsics(images[s], K[s], K[ref], size)
+                              for s in sources])
+    return {"ref_image": images[ref], "src_images": src_images, "K": K[ref],
+            "src_T_ref": src_T_ref}, scale
