@@ -1,4 +1,6 @@
-"""``nassd reconstruct`` end to end on small rendered sequences, with a tiny untrained model."""
+"""``nassd reconstruct`` end to end on small rendered sequences, with a tiny untrained model:
+with a COLMAP model of the true poses, and with SfM on photographed synthetic scenes, whose
+poses must match the ground truth."""
 import json
 
 import numpy as np
@@ -10,10 +12,11 @@ from model_helpers import single_thread
 from colmap_helpers import write_colmap_model
 from nassd.checkpoint import FORMAT, VERSION, save_atomic
 from nassd.config import config_from_dict
-from nassd.data.colmap import depth_range, read_colmap_model
+from nassd.data.colmap import depth_range, is_pinhole_model, read_colmap_model
 from nassd.data.geometry import backproject
 from nassd.data.io import write_rgb
 from nassd.data.synthetic import random_intrinsics, random_scene, random_views
+from nassd.data.synthetic_photo import render_sequence
 from nassd.models import NASModel
 from nassd.ply import read_ply
 
@@ -98,3 +101,58 @@ def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, capsys):
     assert run_cli("reconstruct", partial, tmp_path / "c", "--colmap", model,
                    "--checkpoint", checkpoint) == 1
     assert "2 of the model's 4 images are not in" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def sfm_run(checkpoint, tmp_path_factory):
+    """``nassd reconstruct`` with SfM on 8 photographed views at 320x240 (a seed whose views
+    register; SIFT needs the photographic textures): (sequence, output folder, exit status)."""
+    root = tmp_path_factory.mktemp("sfm")
+    sequence = render_sequence(1, views=8, height=240, width=320)
+    (root / "images").mkdir()
+    for i, image in enumerate(sequence["images"]):
+        write_rgb(root / "images" / f"{i:03d}.png", image)
+    status = run_cli("reconstruct", root / "images", root / "out", "--checkpoint", checkpoint,
+                     "--ops", "reference", "--device", "cpu", "--max-size", 160,
+                     "--num-sources", 3, "--batch-size", 4, "--no-progress")
+    return sequence, root, status
+
+
+def similarity_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera, the rotation error (degrees) and centre distance after the similarity
+    ``X_true = s R X + t`` that best aligns the estimated world-to-camera ``poses`` to ``truth``
+    (R from the camera orientations, s and t from the centres, by least squares)."""
+    R, R_true = poses[:, :3, :3], truth[:, :3, :3]
+    u, _, vt = np.linalg.svd(np.einsum("nji,njk->ik", R, R_true))    # sum R_i^T R_true_i
+    align = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    centers = -np.einsum("nji,nj->ni", R, poses[:, :3, 3])
+    centers_true = -np.einsum("nji,nj->ni", R_true, truth[:, :3, 3])
+    a, b = centers - centers.mean(0), centers_true - centers_true.mean(0)
+    scale = np.sum((a @ align.T) * b) / np.sum(a * a)
+    moved = scale * (centers - centers.mean(0)) @ align.T + centers_true.mean(0)
+    cosine = (np.einsum("nji,njk,lk->nil", R_true, R, align).trace(axis1=1, axis2=2) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cosine, -1, 1))), np.linalg.norm(moved - centers_true, axis=1)
+
+
+def test_sfm_recovers_the_true_poses(sfm_run):
+    sequence, root, status = sfm_run
+    assert status == 0
+    model, images = root / "out" / "sparse" / "0", root / "images"
+    if not is_pinhole_model(model):                   # SIMPLE_RADIAL, undistorted by the command
+        model, images = root / "out" / "undistorted" / "sparse", root / "out" / "undistorted" / "images"
+    views = read_colmap_model(model, images)
+    assert views.names == [f"{i:03d}.png" for i in range(8)]
+    rotation, center = similarity_errors(views.poses, sequence["poses"])
+    scene_size = float(np.median(sequence["depths"]))
+    assert rotation.max() < 1.0 and center.max() < 0.01 * scene_size
+
+
+def test_photos_to_a_fused_cloud_with_sfm(sfm_run):
+    _, root, status = sfm_run
+    assert status == 0
+    out = root / "out"
+    assert len(list((out / "views").glob("*/depth.npy"))) == 8
+    height, width = np.load(out / "views" / "000" / "depth.npy").shape
+    assert width == 160 and height % 4 == 0 and 100 <= height <= 120   # undistortion crops
+    assert {"nx", "red"} <= set(read_ply(out / "fused.ply"))
+    assert (out / "preview.png").is_file() and (out / "sparse" / "0").is_dir()
