@@ -41,6 +41,8 @@ def render_cloud_preview(path: str | Path, points: np.ndarray, colors: np.ndarra
     local = (points - center) @ rotation.T                 # mean-camera coordinates
     cams = (-np.einsum("nji,nj->ni", poses[:, :3, :3], poses[:, :3, 3]) - center) @ rotation.T
     figure, (front, top) = plt.subplots(1, 2, figsize=(10, 4.2), dpi=100)
+    # marker area (points^2) so that the drawn points about cover a panel of ~400x350 pixels
+    marker = float(np.clip(1.5e5 / max(len(points), 1), 0.5, 20.0))
     if len(points):
         extent = float(np.percentile(np.linalg.norm(local, axis=1), 90)) or 1.0
         eye = local + np.array([0.0, 0.15, 0.6]) * extent  # step back and up a little
@@ -48,10 +50,11 @@ def render_cloud_preview(path: str | Path, points: np.ndarray, colors: np.ndarra
         order = np.argsort(-eye[ahead, 2])
         x = eye[ahead, 0][order] / eye[ahead, 2][order]
         y = eye[ahead, 1][order] / eye[ahead, 2][order]
-        front.scatter(x, y, c=colors[ahead][order] / 255.0, s=0.5, marker=".", linewidths=0)
+        front.scatter(x, y, c=colors[ahead][order] / 255.0, s=marker, marker="s", linewidths=0)
         front.set_xlim(*np.percentile(x, [1, 99]))
         front.set_ylim(*np.percentile(y, [99, 1]))                 # image y runs down
-        top.scatter(local[:, 0], local[:, 2], c=colors / 255.0, s=0.5, marker=".", linewidths=0)
+        top.scatter(local[:, 0], local[:, 2], c=colors / 255.0, s=marker, marker="s",
+                    linewidths=0)
     top.scatter(cams[:, 0], cams[:, 2], c="red", s=12, marker="^", label="cameras")
     top.legend(loc="upper right", fontsize=8)
     top.set_aspect("equal", adjustable="datalim")

@@ -1,0 +1,74 @@
+"""Time ``nassd reconstruct`` per stage on a rendered photographic sequence, and picture the
+fusion of its ground-truth depth maps.
+
+    python bench/reconstruct_sequence.py OUT_DIR [--views 10 --height 480 --width 640]
+        [--checkpoint CKPT] [-- extra nassd reconstruct options]
+
+Writes ``OUT_DIR/images/`` (the sequence), runs ``nassd reconstruct OUT_DIR/images
+OUT_DIR/run`` (SfM included) and prints its ``timings.json``; without ``--checkpoint`` the model
+is the default architecture, untrained (the timings do not depend on the weights). Also writes
+``OUT_DIR/ground_truth_preview.png``: the fusion stage on the true depth maps, normals and poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nassd.checkpoint import FORMAT, VERSION, save_atomic
+from nassd.cli import main
+from nassd.cloud_preview import render_cloud_preview
+from nassd.config import config_from_dict
+from nassd.data.io import write_rgb
+from nassd.data.synthetic_photo import render_sequence
+from nassd.fusion import fuse_depth_maps
+from nassd.models import NASModel
+
+
+def untrained_checkpoint(path: Path) -> Path:
+    config = config_from_dict({})
+    torch.manual_seed(0)
+    model = NASModel.build(**config.model.build_kwargs())
+    return save_atomic({"format": FORMAT, "version": VERSION, "step": 0,
+                        "config": config.to_dict(), "model": model.state_dict()}, path)
+
+
+def main_bench(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("out_dir", type=Path)
+    parser.add_argument("--views", type=int, default=10)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--checkpoint", type=Path)
+    args, extra = parser.parse_known_args(argv)
+    extra = [a for a in extra if a != "--"]
+    out = args.out_dir
+    sequence = render_sequence(args.seed, args.views, args.height, args.width)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    for i, image in enumerate(sequence["images"]):
+        write_rgb(out / "images" / f"{i:03d}.png", image)
+    count = args.views
+    truth = fuse_depth_maps(
+        torch.from_numpy(sequence["depths"]), torch.from_numpy(sequence["K"]).expand(count, 3, 3),
+        torch.from_numpy(sequence["poses"]),
+        torch.from_numpy(sequence["images"]).permute(0, 3, 1, 2).float() / 255,
+        [[j for j in range(count) if j != i] for i in range(count)],
+        torch.from_numpy(sequence["normals"]))
+    render_cloud_preview(out / "ground_truth_preview.png", truth.points, truth.colors,
+                         sequence["poses"], title="ground-truth depth maps, fused")
+    checkpoint = args.checkpoint or untrained_checkpoint(out / "untrained.pt")
+    status = main(["reconstruct", str(out / "images"), str(out / "run"), "--checkpoint",
+                   str(checkpoint), "--no-progress", *extra])
+    if status == 0:
+        print(json.dumps(json.loads((out / "run" / "timings.json").read_text()), indent=2))
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main_bench())
