@@ -17,7 +17,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from nassd.checkpoint import FORMAT, VERSION, save_atomic

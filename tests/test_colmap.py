@@ -60,14 +60,16 @@ def test_a_pycolmap_model_reads_back_to_its_poses(tmp_path, fresh_seed, text):
         seen = {tuple(np.round(p, 9)) for p in views.points[views.visibility[i]]}
         assert seen == {tuple(np.round(p, 9)) for p in points[inside]}
         near, far = depth_range(views, i, (0, 100))
-        assert near == pytest.approx(cam[inside, 2].min()) and far == pytest.approx(cam[inside, 2].max())
+        assert near == pytest.approx(cam[inside, 2].min())
+        assert far == pytest.approx(cam[inside, 2].max())
 
 
 def test_qvec_is_w_x_y_z_and_principal_point_moves_by_half_a_pixel(tmp_path, fresh_seed):
     # A hand-written COLMAP 3.x text model: a quarter turn about z, qvec = (cos 45, 0, 0, sin 45).
     model = tmp_path / "sparse"
     model.mkdir()
-    (model / "cameras.txt").write_text("1 PINHOLE 64 48 100 110 32 24\n2 SIMPLE_PINHOLE 64 48 90 30.5 20\n")
+    (model / "cameras.txt").write_text("1 PINHOLE 64 48 100 110 32 24\n"
+                                       "2 SIMPLE_PINHOLE 64 48 90 30.5 20\n")
     h = np.sqrt(0.5)
     (model / "images.txt").write_text(
         f"1 {h} 0 0 {h} 1 2 3 1 a.png\n10 20 1\n"

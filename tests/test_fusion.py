@@ -1,4 +1,5 @@
-"""Fusion of depth maps: ground-truth maps give points on the true surfaces; a wrong map drops out."""
+"""Fusion of depth maps: ground-truth maps give points on the true surfaces, a wrong map drops
+out."""
 import numpy as np
 import pytest
 import torch
@@ -85,7 +86,8 @@ def test_agreement_thresholds(scene):
     assert relative[agree].max() < 0.01
     holes = depth.clone()
     holes[:, ::2] = 0
-    assert not check_consistency(holes, K, holes, K, torch.eye(4, dtype=torch.float64))[0][:, ::2].any()
+    agree, _ = check_consistency(holes, K, holes, K, torch.eye(4, dtype=torch.float64))
+    assert not agree[:, ::2].any()
 
 
 def test_bad_arguments_are_named(scene):

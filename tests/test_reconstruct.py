@@ -101,6 +101,12 @@ def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, capsys):
     assert run_cli("reconstruct", partial, tmp_path / "c", "--colmap", model,
                    "--checkpoint", checkpoint) == 1
     assert "2 of the model's 4 images are not in" in capsys.readouterr().err
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for i in range(3):
+        write_rgb(blank / f"{i}.png", np.full((48, 64, 3), 120, np.uint8))
+    assert run_cli("reconstruct", blank, tmp_path / "d", "--checkpoint", checkpoint) == 1
+    assert "SfM registered 0 of 3 images" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +137,8 @@ def similarity_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     scale = np.sum((a @ align.T) * b) / np.sum(a * a)
     moved = scale * (centers - centers.mean(0)) @ align.T + centers_true.mean(0)
     cosine = (np.einsum("nji,njk,lk->nil", R_true, R, align).trace(axis1=1, axis2=2) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cosine, -1, 1))), np.linalg.norm(moved - centers_true, axis=1)
+    return (np.degrees(np.arccos(np.clip(cosine, -1, 1))),
+            np.linalg.norm(moved - centers_true, axis=1))
 
 
 def test_sfm_recovers_the_true_poses(sfm_run):
@@ -139,7 +146,7 @@ def test_sfm_recovers_the_true_poses(sfm_run):
     assert status == 0
     model, images = root / "out" / "sparse" / "0", root / "images"
     if not is_pinhole_model(model):                   # SIMPLE_RADIAL, undistorted by the command
-        model, images = root / "out" / "undistorted" / "sparse", root / "out" / "undistorted" / "images"
+        model, images = root / "out/undistorted/sparse", root / "out/undistorted/images"
     views = read_colmap_model(model, images)
     assert views.names == [f"{i:03d}.png" for i in range(8)]
     rotation, center = similarity_errors(views.poses, sequence["poses"])

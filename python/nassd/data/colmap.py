@@ -172,7 +172,8 @@ def read_colmap_model(model_dir: PathLike, image_dir: PathLike) -> ColmapViews:
                        np.array(sizes, np.int64), np.stack(poses), points, visibility)
 
 
-def undistort_model(model_dir: PathLike, image_dir: PathLike, out_dir: PathLike) -> tuple[Path, Path]:
+def undistort_model(model_dir: PathLike, image_dir: PathLike,
+                    out_dir: PathLike) -> tuple[Path, Path]:
     """Undistort a model's images and cameras to pinhole ones with pycolmap.
 
     Writes ``out_dir/images`` and ``out_dir/sparse``; returns (model folder, image folder).
