@@ -9,7 +9,7 @@ from nassd.data.synthetic import random_intrinsics, random_scene, random_views
 from nassd.fusion import check_consistency, fuse_depth_maps
 from nassd.ply import read_ply, write_ply
 
-VIEWS, HEIGHT, WIDTH = 4, 45, 61
+VIEWS, HEIGHT, WIDTH = 4, 61, 81
 
 
 @pytest.fixture
@@ -52,8 +52,10 @@ def test_ground_truth_depth_fuses_onto_the_surfaces(scene):
     scene, views = scene
     cloud = fuse_depth_maps(views["depths"], views["K"], views["poses"], views["images"],
                             others(VIEWS), normals=views["normals"], min_views=2)
-    assert len(cloud.points) > 0.3 * VIEWS * HEIGHT * WIDTH
-    assert np.percentile(surface_error(scene, cloud, views["poses"]), 99) < 0.005
+    assert len(cloud.points) > 0.15 * VIEWS * HEIGHT * WIDTH
+    errors = surface_error(scene, cloud, views["poses"])
+    # within 0.5% of the depth; the few worst (blends at edges) within the 1% agreement
+    assert np.percentile(errors, 99) < 0.005 and errors.max() < 0.01
     # normals are unit vectors in world coordinates, colours the reference pixels'
     np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
     first = cloud.kept[0]
@@ -68,16 +70,17 @@ def test_a_corrupted_depth_map_is_dropped(scene):
     cloud = fuse_depth_maps(depths, views["K"], views["poses"], views["images"],
                             others(VIEWS), min_views=2)
     assert cloud.kept[2].mean() < 0.01
-    assert min(cloud.kept[v].mean() for v in (0, 1, 3)) > 0.3
-    assert np.percentile(surface_error(scene, cloud, views["poses"]), 99) < 0.005
+    assert min(cloud.kept[v].mean() for v in (0, 1, 3)) > 0.1
+    errors = surface_error(scene, cloud, views["poses"])
+    assert np.percentile(errors, 99) < 0.005 and errors.max() < 0.01
 
 
 def test_agreement_thresholds(scene):
     _, views = scene
     depth, K = views["depths"][0], views["K"][0]
     T = views["poses"][1] @ torch.linalg.inv(views["poses"][0])
-    # inside the 1% depth threshold most pixels agree; 3% off, only chance coincidences do
-    for scale, lo, hi in ((1.0, 0.5, 1.0), (1.004, 0.5, 1.0), (1.03, 0.0, 0.02)):
+    # inside the 1% depth threshold the overlap agrees; 3% off, only chance coincidences do
+    for scale, lo, hi in ((1.0, 0.2, 1.0), (1.004, 0.2, 1.0), (1.03, 0.0, 0.02)):
         agree, _ = check_consistency(depth * scale, K, views["depths"][1], K, T)
         assert lo <= agree.double().mean() <= hi
     # the agreeing source points are the reference's own points, back in its frame

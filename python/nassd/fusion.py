@@ -1,7 +1,7 @@
 """Fusion of per-view depth maps into one point cloud by geometric consistency (as MVSNet's).
 
 A pixel p of view r with depth d is checked against each of its source views s: its 3D point
-projects into s at p_s; s's depth there (bilinear) gives a point of s, which projects back into
+projects into s at p_s; s's depth there (bilinear in inverse depth) gives a point of s, which projects back into
 r at p' with depth d'. The views agree on p when
 
     |p' - p| < max_reprojection (pixels)   and   |d' - d| / d < max_relative_depth.
@@ -42,17 +42,31 @@ def _project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch
     return pixels, z
 
 
-def _sample(depth: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear samples of an (H, W) depth map at (2, N) pixels, and where all four neighbours
-    are valid (a sample across a hole or the image border would invent depth)."""
+def _sample(depth: torch.Tensor, pixels: torch.Tensor,
+            max_spread: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths of an (H, W) map at (2, N) pixels, and whether each sample is trustworthy: its
+    four neighbours are valid (not across a hole or the image border) and within a factor
+    ``1 + max_spread`` of each other (not across a depth edge, where a blend of the near and
+    the far surface lies on neither).
+
+    Inverse depth is interpolated bilinearly: on a plane it is affine in the pixel coordinates,
+    so the sample is exact there (depth itself is not, and would bend planes between pixels).
+    """
     height, width = depth.shape
     valid = valid_depth(depth)
+    inverse = torch.where(valid, 1.0 / torch.where(valid, depth, 1.0), 0.0)
     grid = torch.stack([pixels[0] / max(width - 1, 1) * 2 - 1,
                         pixels[1] / max(height - 1, 1) * 2 - 1], -1).reshape(1, 1, -1, 2)
-    stacked = torch.stack([torch.where(valid, depth, 0.0), valid.to(depth.dtype)])[None]
+    stacked = torch.stack([inverse, valid.to(depth.dtype)])[None]
     sampled = F.grid_sample(stacked, grid.to(depth.dtype), mode="bilinear",
                             padding_mode="zeros", align_corners=True)[0, :, 0]
-    return sampled[0], sampled[1] > 1 - 1e-6
+    # spread of each 2x2 cell, indexed by its top-left pixel
+    cells = inverse[None, None]
+    spread = F.max_pool2d(cells, 2, 1) / (-F.max_pool2d(-cells, 2, 1)).clamp(min=1e-300) - 1
+    col = pixels[0].floor().clamp(0, max(width - 2, 0)).long()
+    row = pixels[1].floor().clamp(0, max(height - 2, 0)).long()
+    ok = (sampled[1] > 1 - 1e-6) & (spread[0, 0, row, col] < max_spread)
+    return torch.where(ok, 1.0 / torch.where(ok, sampled[0], 1.0), 0.0), ok
 
 
 def check_consistency(depth_ref: torch.Tensor, K_ref: torch.Tensor, depth_src: torch.Tensor,
@@ -76,7 +90,9 @@ def check_consistency(depth_ref: torch.Tensor, K_ref: torch.Tensor, depth_src: t
     ref_points = ref_points.reshape(3, -1)
     in_src = src_T_ref[:3, :3] @ ref_points + src_T_ref[:3, 3:]
     pixels_src, z_src = _project(in_src, K_src)
-    sampled, sampled_ok = _sample(depth_src, pixels_src)
+    # A blend across a crease of a cell whose corners differ by s is off by up to about s/4:
+    # cells up to twice the depth tolerance keep blends within half of it.
+    sampled, sampled_ok = _sample(depth_src, pixels_src, 2 * max_relative_depth)
     src_points = torch.linalg.solve(
         K_src, torch.cat([pixels_src, torch.ones_like(pixels_src[:1])])) * sampled
     ref_T_src = torch.linalg.inv(src_T_ref)
