@@ -22,7 +22,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .geometry import pixel_grid, relative_pose
 from .io import PathLike
+from .sample import load_image
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
@@ -269,12 +271,12 @@ def resample_to_intrinsics(image: torch.Tensor, K_from: torch.Tensor, K_to: torc
     Args:
         image: (3, H0, W0) with intrinsics ``K_from`` (3, 3); ``K_to`` (3, 3) at ``size``.
     """
-    height, width = size
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64),
-                          torch.arange(width, dtype=torch.float64), indexing="ij")
-    pixels = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
-    source = K_from.double() @ torch.linalg.solve(K_to.double(), pixels)
     h0, w0 = image.shape[-2:]
+    if (h0, w0) == tuple(size) and torch.equal(K_from, K_to):
+        return image                                     # the same camera: nothing to do
+    height, width = size
+    pixels = pixel_grid(height, width, torch.float64).reshape(3, -1)
+    source = K_from.double() @ torch.linalg.solve(K_to.double(), pixels)
     # align_corners=True: -1 and 1 are the centres of the first and last pixels (DESIGN §2).
     grid = torch.stack([source[0] / source[2] / max(w0 - 1, 1) * 2 - 1,
                         source[1] / source[2] / max(h0 - 1, 1) * 2 - 1], -1)
@@ -296,8 +298,7 @@ def load_views(views: ColmapViews, size: tuple[int, int]) -> tuple[torch.Tensor,
 
     Returns (N, 3, H, W) float32 images in [0, 1] (antialiased resizing) and (N, 3, 3) K.
     """
-    from ..datasets import resize_sample
-    from .sample import load_image
+    from ..datasets import resize_sample           # the pipeline's resizing (K follows)
 
     images, K = [], []
     for path, K_view in zip(views.image_paths, views.K):
@@ -326,8 +327,6 @@ def view_sample(views: ColmapViews, images: torch.Tensor, K: torch.Tensor, ref: 
     Returns:
         (sample dict of sample.py without ground truth, scale).
     """
-    from .geometry import relative_pose
-
     near, _ = depth_range(views, ref, percentiles)
     scale = mindepth / (0.9 * near)
     size = tuple(images.shape[-2:])
