@@ -34,6 +34,7 @@ from .evaluate import run_model, to_device
 from .models.inference import FastInference, fast_inference, format_stage_times
 from .pictures import (add_format_option, depth_panel, depth_range, map_figure, normal_panel,
                        probability_panel, save_figure)
+from .ply import write_ply
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
@@ -88,23 +89,6 @@ def sample_from_scene(scene_dir: Path, ref_frame: int, src_frames: Optional[list
                                        scene.images[ref_frame], ref_image),
             "K": torch.from_numpy(scene.K).float(),
             "src_T_ref": torch.from_numpy(np.stack(poses)).float()}
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Binary little-endian PLY of (N, 3) float32 points and (N, 3) uint8 colours."""
-    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    for i, axis in enumerate("xyz"):
-        vertex[axis] = points[:, i]
-    for i, channel in enumerate(("red", "green", "blue")):
-        vertex[channel] = colors[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with open(path, "wb") as file:
-        file.write(header.encode("ascii"))
-        file.write(vertex.tobytes())
 
 
 def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,

@@ -1,0 +1,165 @@
+"""``nassd reconstruct`` end to end on small rendered sequences, with a tiny untrained model:
+with a COLMAP model of the true poses, and with SfM on photographed synthetic scenes, whose
+poses must match the ground truth."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cli_helpers import TINY_MODEL, run_cli
+from model_helpers import single_thread
+from colmap_helpers import write_colmap_model
+from nassd.checkpoint import FORMAT, VERSION, save_atomic
+from nassd.config import config_from_dict
+from nassd.data.colmap import depth_range, is_pinhole_model, read_colmap_model
+from nassd.data.geometry import backproject
+from nassd.data.io import write_rgb
+from nassd.data.synthetic import random_intrinsics, random_scene, random_views
+from nassd.data.synthetic_photo import render_sequence
+from nassd.models import NASModel
+from nassd.ply import read_ply
+
+HEIGHT, WIDTH, VIEWS = 36, 52, 4
+
+_single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """An untrained tiny model in a checkpoint, as nassd train writes them."""
+    config = config_from_dict({"model": TINY_MODEL})
+    torch.manual_seed(0)
+    model = NASModel.build(**config.model.build_kwargs())
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    return save_atomic({"format": FORMAT, "version": VERSION, "step": 0,
+                        "config": config.to_dict(), "model": model.state_dict()}, path)
+
+
+@pytest.fixture(scope="module")
+def posed_photos(tmp_path_factory):
+    """A rendered sequence as photos, and a COLMAP model of its true poses and points."""
+    root = tmp_path_factory.mktemp("photos")
+    rng = np.random.default_rng(5)
+    scene = random_scene(rng)
+    K = random_intrinsics(rng, HEIGHT, WIDTH)
+    frames = random_views(scene, rng, K, VIEWS, HEIGHT, WIDTH)
+    names = [f"photo_{i}.png" for i in range(VIEWS)]
+    (root / "images").mkdir()
+    points = []
+    for name, frame in zip(names, frames):
+        write_rgb(root / "images" / name, frame["image"])
+        camera = backproject(torch.from_numpy(frame["depth"])[None, None].double(),
+                             torch.from_numpy(K)[None])[0].reshape(3, -1)[:, ::37].T.numpy()
+        P = frame["P"]
+        points.append((camera - P[:3, 3]) @ P[:3, :3])
+    poses = np.stack([f["P"] for f in frames])
+    model = write_colmap_model(root / "sparse", K, (HEIGHT, WIDTH), poses,
+                               np.concatenate(points), names, text=False)
+    return root / "images", model
+
+
+def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, tmp_path, capsys):
+    images, model = posed_photos
+    out = tmp_path / "out"
+    assert run_cli("reconstruct", images, out, "--colmap", model, "--checkpoint", checkpoint,
+                   "--ops", "reference", "--device", "cpu", "--num-sources", 2,
+                   "--batch-size", 4, "--no-progress") == 0
+    printed = capsys.readouterr().out
+    assert f"{VIEWS} of {VIEWS} images registered" in printed and "fused.ply" in printed
+    views = read_colmap_model(model, images)
+    for i, name in enumerate(views.names):
+        view_dir = out / "views" / name.removesuffix(".png")
+        depth = np.load(view_dir / "depth.npy")
+        assert depth.shape == (HEIGHT, WIDTH)
+        # depths in the model's units: inside the sweep range set from the view's sparse points
+        near = 0.9 * depth_range(views, i)[0]
+        assert (depth >= 0.99 * near).all() and (depth <= near * TINY_MODEL["num_planes"]).all()
+        assert np.load(view_dir / "normal.npy").shape == (3, HEIGHT, WIDTH)
+        for picture in ("depth.png", "normal.png", "confidence.png"):
+            assert (view_dir / picture).is_file()
+    cloud = read_ply(out / "fused.ply")
+    assert {"x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"} == set(cloud)
+    assert (out / "preview.png").stat().st_size > 1000
+    timings = json.loads((out / "timings.json").read_text())
+    assert set(timings["seconds"]) == {"sfm", "setup", "depth", "fusion"}
+
+
+def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, capsys):
+    images, model = posed_photos
+    assert run_cli("reconstruct", images, tmp_path / "a", "--colmap", model) == 1
+    assert "needs --checkpoint" in capsys.readouterr().err
+    lonely = tmp_path / "one"
+    lonely.mkdir()
+    write_rgb(lonely / "a.png", np.zeros((8, 8, 3), np.uint8))
+    assert run_cli("reconstruct", lonely, tmp_path / "b", "--checkpoint", checkpoint) == 1
+    assert "1 image(s); reconstruct needs at least 2" in capsys.readouterr().err
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    for path in sorted(images.iterdir())[:2]:
+        (partial / path.name).write_bytes(path.read_bytes())
+    assert run_cli("reconstruct", partial, tmp_path / "c", "--colmap", model,
+                   "--checkpoint", checkpoint) == 1
+    assert "2 of the model's 4 images are not in" in capsys.readouterr().err
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for i in range(3):
+        write_rgb(blank / f"{i}.png", np.full((48, 64, 3), 120, np.uint8))
+    assert run_cli("reconstruct", blank, tmp_path / "d", "--checkpoint", checkpoint) == 1
+    assert "SfM registered 0 of 3 images" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def sfm_run(checkpoint, tmp_path_factory):
+    """``nassd reconstruct`` with SfM on 8 photographed views at 320x240 (a seed whose views
+    register; SIFT needs the photographic textures): (sequence, output folder, exit status)."""
+    root = tmp_path_factory.mktemp("sfm")
+    sequence = render_sequence(1, views=8, height=240, width=320)
+    (root / "images").mkdir()
+    for i, image in enumerate(sequence["images"]):
+        write_rgb(root / "images" / f"{i:03d}.png", image)
+    status = run_cli("reconstruct", root / "images", root / "out", "--checkpoint", checkpoint,
+                     "--ops", "reference", "--device", "cpu", "--max-size", 160,
+                     "--num-sources", 3, "--batch-size", 4, "--no-progress")
+    return sequence, root, status
+
+
+def similarity_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera, the rotation error (degrees) and centre distance after the similarity
+    ``X_true = s R X + t`` that best aligns the estimated world-to-camera ``poses`` to ``truth``
+    (R from the camera orientations, s and t from the centres, by least squares)."""
+    R, R_true = poses[:, :3, :3], truth[:, :3, :3]
+    u, _, vt = np.linalg.svd(np.einsum("nji,njk->ik", R, R_true))    # sum R_i^T R_true_i
+    align = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    centers = -np.einsum("nji,nj->ni", R, poses[:, :3, 3])
+    centers_true = -np.einsum("nji,nj->ni", R_true, truth[:, :3, 3])
+    a, b = centers - centers.mean(0), centers_true - centers_true.mean(0)
+    scale = np.sum((a @ align.T) * b) / np.sum(a * a)
+    moved = scale * (centers - centers.mean(0)) @ align.T + centers_true.mean(0)
+    cosine = (np.einsum("nji,njk,lk->nil", R_true, R, align).trace(axis1=1, axis2=2) - 1) / 2
+    return (np.degrees(np.arccos(np.clip(cosine, -1, 1))),
+            np.linalg.norm(moved - centers_true, axis=1))
+
+
+def test_sfm_recovers_the_true_poses(sfm_run):
+    sequence, root, status = sfm_run
+    assert status == 0
+    model, images = root / "out" / "sparse" / "0", root / "images"
+    if not is_pinhole_model(model):                   # SIMPLE_RADIAL, undistorted by the command
+        model, images = root / "out/undistorted/sparse", root / "out/undistorted/images"
+    views = read_colmap_model(model, images)
+    assert views.names == [f"{i:03d}.png" for i in range(8)]
+    rotation, center = similarity_errors(views.poses, sequence["poses"])
+    scene_size = float(np.median(sequence["depths"]))
+    assert rotation.max() < 1.0 and center.max() < 0.01 * scene_size
+
+
+def test_photos_to_a_fused_cloud_with_sfm(sfm_run):
+    _, root, status = sfm_run
+    assert status == 0
+    out = root / "out"
+    assert len(list((out / "views").glob("*/depth.npy"))) == 8
+    height, width = np.load(out / "views" / "000" / "depth.npy").shape
+    assert width == 160 and height % 4 == 0 and 100 <= height <= 120   # undistortion crops
+    assert {"nx", "red"} <= set(read_ply(out / "fused.ply"))
+    assert (out / "preview.png").is_file() and (out / "sparse" / "0").is_dir()
