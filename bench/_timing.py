@@ -6,6 +6,8 @@ before the run (the inputs).
 """
 from __future__ import annotations
 
+import json
+import os
 import platform
 import statistics
 import time
@@ -139,3 +141,12 @@ def op_bench_main(op: str, doc: str, run, layout: str, default_sizes, argv=None,
     print(f"{op} on {args.device}: {device_name(args.device)}; torch {torch.__version__}; "
           f"nassd_ext {nassd_ext.build_info().get('version')}")
     print(format_rows(rows, extra=extra_columns))
+
+
+def write_results(path: str, facts: Dict, rows: Sequence[Dict]) -> None:
+    """``{"facts": ..., "rows": [...]}`` to ``path``, atomically: a run cut short keeps its rows."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"facts": facts, "rows": list(rows)}, f, indent=1)
+    os.replace(tmp, path)

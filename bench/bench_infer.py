@@ -25,7 +25,6 @@ percentile of the relative difference, held to ``DEPTH_TOLERANCE`` of
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -116,14 +115,6 @@ def run_one(setting: str, dtype: str, size, args, device: torch.device,
     return row, depth
 
 
-def _write_json(path: str, facts: Dict, rows: List[Dict]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump({"facts": facts, "rows": rows}, f, indent=1)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> List[Dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -176,7 +167,7 @@ def main(argv=None) -> List[Dict]:
                   f"{row.get('depth_rel_p99', float('nan')):.2e}, {row['status']}\n"
                   f"    {stages}", flush=True)
             if args.json:
-                _write_json(args.json, facts, rows)
+                _timing.write_results(args.json, facts, rows)
     return rows
 
 

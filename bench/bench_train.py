@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import os
 import platform
@@ -253,14 +252,6 @@ def format_rows(rows: Sequence[Dict]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in table)
 
 
-def _write_json(path: str, facts: Dict, rows: List[Dict]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump({"facts": facts, "rows": rows}, f, indent=1)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> List[Dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -316,7 +307,7 @@ def main(argv=None) -> List[Dict]:
               f"{row['peak_mb'] if row['peak_mb'] is None else round(row['peak_mb'])} MiB, "
               f"{row['status']}", file=sys.stderr, flush=True)
         if args.json:
-            _write_json(args.json, facts, rows)
+            _timing.write_results(args.json, facts, rows)
     print(format_rows(rows))
     return rows
 
