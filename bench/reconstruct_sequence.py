@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from nassd.checkpoint import FORMAT, VERSION, save_atomic
+from nassd.checkpoint import save_checkpoint
 from nassd.cli import main
 from nassd.cloud_preview import render_cloud_preview
 from nassd.config import config_from_dict
@@ -33,8 +33,8 @@ def untrained_checkpoint(path: Path) -> Path:
     config = config_from_dict({})
     torch.manual_seed(0)
     model = NASModel.build(**config.model.build_kwargs())
-    return save_atomic({"format": FORMAT, "version": VERSION, "step": 0,
-                        "config": config.to_dict(), "model": model.state_dict()}, path)
+    return save_checkpoint({"step": 0, "config": config.to_dict(), "model": model.state_dict()},
+                           path)
 
 
 def main_bench(argv=None) -> int:

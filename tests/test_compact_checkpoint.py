@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from cli_helpers import TINY_MODEL, run_cli, write_tiny_data
-from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, load_checkpoint,
-                              model_from_checkpoint, save_atomic)
+from nassd.checkpoint import (CheckpointError, load_checkpoint, model_from_checkpoint,
+                              save_atomic, save_checkpoint)
 from nassd.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
                                       unpack_checkpoint)
 from nassd.config import TrainConfig, apply_overrides
@@ -29,9 +29,8 @@ def tiny_config(data_dir, out_dir, **overrides) -> TrainConfig:
 def untrained_checkpoint(data_dir, path):
     """A checkpoint of the tiny model as built, without training it."""
     config = tiny_config(data_dir, path.parent)
-    state = {"format": FORMAT, "version": VERSION, "step": 0, "config": config.to_dict(),
-             "model": build_model(config).state_dict()}
-    return save_atomic(state, path)
+    state = {"step": 0, "config": config.to_dict(), "model": build_model(config).state_dict()}
+    return save_checkpoint(state, path)
 
 
 def test_a_run_resumed_from_packed_parts_on_a_fresh_folder_continues_exactly(data_dir, tmp_path):
@@ -60,7 +59,7 @@ def test_missing_foreign_and_damaged_parts_are_named(data_dir, tmp_path):
     parts = pack_checkpoint(source, tmp_path / "a", max_part_bytes=64 * 1024)
     changed = load_checkpoint(source)
     changed["step"] = 7
-    other = pack_checkpoint(save_atomic(changed, tmp_path / "other.pt"), tmp_path / "b",
+    other = pack_checkpoint(save_checkpoint(changed, tmp_path / "other.pt"), tmp_path / "b",
                             max_part_bytes=64 * 1024)
     parts[1].unlink()
     with pytest.raises(CheckpointError, match=r"needs parts 0\.\.\d+"):

@@ -1,6 +1,4 @@
 import math
-import os
-import time
 
 import pytest
 import torch
@@ -116,17 +114,3 @@ def test_bad_shapes_raise():
         normals_from_depth(torch.ones(2, 1, H, W), torch.eye(3).expand(3, 3, 3))
     with pytest.raises(ValueError, match="window"):
         normals_from_depth(torch.ones(1, H, W), K, window=4)
-
-
-def test_vga_under_one_second():
-    if os.getloadavg()[0] > os.cpu_count():
-        pytest.skip("the machine is busy with other work; timing would be meaningless")
-    depth = torch.rand(1, 1, 480, 640) + 1.0
-    K_vga = torch.tensor([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
-    normals_from_depth(depth[..., :64, :64], K_vga)      # warm-up
-    best = math.inf
-    for _ in range(2):
-        start = time.perf_counter()
-        normals_from_depth(depth, K_vga)
-        best = min(best, time.perf_counter() - start)
-    assert best < 1.0

@@ -10,7 +10,7 @@ import torch
 from cli_helpers import TINY_MODEL, run_cli
 from model_helpers import single_thread
 from colmap_helpers import write_colmap_model
-from nassd.checkpoint import FORMAT, VERSION, save_atomic
+from nassd.checkpoint import save_checkpoint
 from nassd.config import config_from_dict
 from nassd.data.colmap import depth_range, is_pinhole_model, read_colmap_model
 from nassd.data.geometry import backproject
@@ -32,8 +32,8 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     model = NASModel.build(**config.model.build_kwargs())
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    return save_atomic({"format": FORMAT, "version": VERSION, "step": 0,
-                        "config": config.to_dict(), "model": model.state_dict()}, path)
+    return save_checkpoint({"step": 0, "config": config.to_dict(), "model": model.state_dict()},
+                           path)
 
 
 @pytest.fixture(scope="module")

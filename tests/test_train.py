@@ -203,6 +203,7 @@ def test_an_error_in_a_data_file_saves_the_last_step(data_dir, tmp_path, monkeyp
     class BadFileAtFifthRead(torch.utils.data.Dataset):
         def __init__(self, base):
             self.base, self.reads = base, 0
+            self.samples_with_normals = base.samples_with_normals
 
         def __len__(self):
             return len(self.base)

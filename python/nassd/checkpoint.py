@@ -55,6 +55,14 @@ def save_atomic(obj, path: str | Path) -> Path:
     return path
 
 
+def save_checkpoint(state: dict, path: str | Path) -> Path:
+    """Write ``state`` as a checkpoint of the current format: ``format`` and ``version`` stamped,
+    ``checksum`` computed over the rest, the file written atomically."""
+    state = {**state, "format": FORMAT, "version": VERSION}
+    state["checksum"] = state_checksum(state)
+    return save_atomic(state, path)
+
+
 def state_checksum(state: dict) -> str:
     """SHA-256 over a checkpoint's entries but ``checksum``: keys, plain values by ``repr``,
     tensors by dtype, shape and bytes."""
@@ -157,12 +165,11 @@ class CheckpointManager:
                 self.best_metric = float("inf") if metric is None else float(metric)
 
     def save(self, state: dict, step: int, metric: Optional[float] = None) -> Path:
-        state = {"format": FORMAT, "version": VERSION, "step": step, "metric": metric, **state}
-        state["checksum"] = state_checksum(state)
-        path = save_atomic(state, self.directory / f"step_{step:08d}.pt")
+        state = {"step": step, "metric": metric, **state}
+        path = save_checkpoint(state, self.directory / f"step_{step:08d}.pt")
         if metric is not None and metric < self.best_metric:
             self.best_metric = metric
-            save_atomic(state, self.directory / "best.pt")
+            save_checkpoint(state, self.directory / "best.pt")
         for old in step_checkpoints(self.directory)[:-self.keep_last]:
             old.unlink(missing_ok=True)
         return path

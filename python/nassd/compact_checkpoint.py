@@ -35,7 +35,7 @@ from typing import Optional
 
 import torch
 
-from .checkpoint import FORMAT, VERSION, CheckpointError, load_checkpoint, save_atomic
+from .checkpoint import CheckpointError, load_checkpoint, save_atomic, save_checkpoint
 
 PART_FORMAT = "nassd-checkpoint-part"
 MiB = 2 ** 20
@@ -146,7 +146,7 @@ def export_model(src: str | Path, dest: str | Path, dtype: str = "bf16",
     ckpt = load_checkpoint(src)
     weights = {k: v.to(EXPORT_DTYPES[dtype]) if v.is_floating_point() else v
                for k, v in ckpt["model"].items()}
-    model = {"format": FORMAT, "version": VERSION, "config": ckpt["config"], "model": weights,
+    model = {"config": ckpt["config"], "model": weights,
              "step": int(ckpt["step"]), "metric": ckpt.get("metric"), "commit": commit,
              "weights_dtype": dtype, "exported_from": Path(src).name}
     buffer = io.BytesIO()
@@ -154,4 +154,4 @@ def export_model(src: str | Path, dest: str | Path, dtype: str = "bf16",
     if max_bytes is not None and buffer.tell() > max_bytes:
         raise ValueError(f"exported model of {src} is {buffer.tell() / 1e6:.1f} MB, over the "
                          f"{max_bytes / 1e6:.1f} MB limit (a stage-2 model is 25 MB in bf16)")
-    return save_atomic(model, dest)
+    return save_checkpoint(model, dest)
