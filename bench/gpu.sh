@@ -15,6 +15,10 @@
 # that the call ends inside its limit with its logs. On a machine with a 10-minute limit per call,
 # split the work: GPU_BENCH=0 (build + tests), then GPU_TESTS=0 GPU_BENCH=0 GPU_SANITIZER=1
 # (memcheck + racecheck; the build is incremental), then GPU_TESTS=0 (benchmark).
+# Pipeline benchmarks after the op benchmark, each into extra.log and its own file: TRAIN_ARGS
+# runs bench/bench_train.py with them (train.json), INFER_ARGS bench/bench_infer.py (infer.json),
+# LOSS_ARGS bench/loss_curve.py (its data and runs in build/loss-curve; loss_curve.json and .png
+# into $OUT); unset, the step is skipped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/build/gpu_out}
@@ -109,6 +113,24 @@ if [ "${GPU_BENCH:-1}" != 0 ]; then
   else
     echo "bench skipped: no bench/bench_ops.py" | tee -a "$SUMMARY"
   fi
+fi
+
+# shellcheck disable=SC2086
+if [ -n "${TRAIN_ARGS:-}" ]; then
+  step train "$OUT/extra.log" "${TRAIN_TIMEOUT:-300}" "$PY" bench/bench_train.py --device cuda \
+    --json "$OUT/train.json" $TRAIN_ARGS || true
+fi
+# shellcheck disable=SC2086
+if [ -n "${INFER_ARGS:-}" ]; then
+  step infer "$OUT/extra.log" "${INFER_TIMEOUT:-240}" "$PY" bench/bench_infer.py --device cuda \
+    --json "$OUT/infer.json" $INFER_ARGS || true
+fi
+# shellcheck disable=SC2086
+if [ -n "${LOSS_ARGS:-}" ]; then
+  rm -rf build/loss-curve
+  step loss "$OUT/extra.log" "${LOSS_TIMEOUT:-240}" "$PY" bench/loss_curve.py --device cuda \
+    --out build/loss-curve $LOSS_ARGS || true
+  cp build/loss-curve/loss_curve.json build/loss-curve/loss_curve.png "$OUT/" 2>/dev/null
 fi
 
 echo "== summary ($(head -1 "$OUT/gpu.txt"))"
