@@ -9,13 +9,14 @@
 // volume. The ref half of concat is a broadcast copy of its own, in 16-byte stores where the
 // rows allow.
 // Backward: the gradient to ref is a per-thread reduction over the planes (no atomics). The
-// gradient to src, for plane depths (B,D), is a gather: one thread per source pixel and group of
-// kChannels channels walks the planes, maps the 2x2-pixel square of source positions whose taps
-// include its pixel back through the inverse homography of the plane, and re-projects the
-// reference pixels in that box with the forward's own arithmetic, adding weight * gradient of the
-// samples that tap it. No atomics, a fixed order: the result is bitwise repeatable. Per-pixel
-// hypotheses (B,D,H,W) have no homography per plane; there the gradient is a bilinear scatter with
-// atomics into an opmath buffer (not deterministic; torch.use_deterministic_algorithms refuses it).
+// gradient to src is by default a bilinear scatter with float atomics into an opmath buffer (the
+// faster of the two forms measured). Under torch.use_deterministic_algorithms(True), plane depths
+// (B,D) take a gather instead: one thread per source pixel and group of kGatherChannels channels
+// walks the planes, maps the 2x2-pixel square of source positions whose taps include its pixel
+// back through the inverse homography of the plane, and re-projects the reference pixels in that
+// box with the forward's own arithmetic, adding weight * gradient of the samples that tap it. No
+// atomics, a fixed order: the result is bitwise repeatable. Per-pixel hypotheses (B,D,H,W) have no
+// homography per plane, so the deterministic setting refuses their backward.
 #include "ops/plane_sweep_volume.h"
 
 #include <ATen/Dispatch.h>
@@ -580,13 +581,15 @@ at::Tensor plane_sweep_volume_cuda(const at::Tensor& ref, const at::Tensor& src,
   return out;
 }
 
-// The gradient to src: the gather for plane depths (deterministic), the scatter with atomics for
-// per-pixel depths.
+// The gradient to src: by default the scatter with atomics (measured faster than the gather on an
+// H200: 1.95 vs 3.44 ms forward+backward at 4x32x64x120x160); under
+// torch.use_deterministic_algorithms(True) the gather for plane depths (bitwise repeatable), and
+// an error for per-pixel depths, which have no homography per plane to gather through.
 template <int kMode>
 at::Tensor src_gradient(const Prepared& p, const at::Tensor& grad) {
   const Shape& s = p.shape;
   auto stream = c10::cuda::getCurrentCUDAStream();
-  if (!s.per_pixel) {
+  if (!s.per_pixel && at::globalContext().deterministicAlgorithms()) {
     auto grad_src = at::empty_like(p.src);
     const int64_t n = s.B * ((s.C + kGatherChannels - 1) / kGatherChannels) * s.Hs * s.Ws;
     AT_DISPATCH_FLOATING_TYPES_AND2(
