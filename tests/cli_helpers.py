@@ -9,6 +9,7 @@ import numpy as np
 import yaml
 
 from nassd.cli import main
+from nassd.config import TrainConfig, apply_overrides
 from nassd.data import write_synthetic_dataset
 
 # The full architecture at widths a 2-core CPU trains in a fraction of a second per step.
@@ -48,3 +49,13 @@ def write_tiny_config(path: Path, data_dir: Path, out_dir: Path, **top) -> Path:
 def run_cli(*args) -> int:
     """``nassd ARGS`` in this process; returns the exit status."""
     return main([str(a) for a in args])
+
+
+def tiny_config(data_dir, out_dir, **overrides) -> TrainConfig:
+    """A training configuration of the tiny model on ``data_dir`` (CPU, reference ops)."""
+    # CPU: exact repeatability needs deterministic kernels (cuDNN backward is not).
+    values = {f"model.{k}": v for k, v in TINY_MODEL.items()}
+    values.update({"data.path": str(data_dir), "data.batch_size": 2, "data.crop": [32, 32],
+                   "ops": "reference", "out_dir": str(out_dir), "log_every": 1,
+                   "ckpt_every": 2, "device": "cpu", **overrides})
+    return apply_overrides(TrainConfig(), values)

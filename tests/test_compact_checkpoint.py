@@ -4,26 +4,17 @@ import json
 import pytest
 import torch
 
-from cli_helpers import TINY_MODEL, run_cli, write_tiny_data
+from cli_helpers import run_cli, tiny_config, write_tiny_data
 from nassd.checkpoint import (CheckpointError, load_checkpoint, model_from_checkpoint,
                               save_atomic, save_checkpoint)
 from nassd.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
                                       unpack_checkpoint)
-from nassd.config import TrainConfig, apply_overrides
 from nassd.train import build_model, train
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     return write_tiny_data(tmp_path_factory.mktemp("tiny_data"))
-
-
-def tiny_config(data_dir, out_dir, **overrides) -> TrainConfig:
-    values = {f"model.{k}": v for k, v in TINY_MODEL.items()}
-    values.update({"data.path": str(data_dir), "data.batch_size": 2, "data.crop": [32, 32],
-                   "ops": "reference", "out_dir": str(out_dir), "log_every": 1,
-                   "ckpt_every": 2, "device": "cpu", **overrides})
-    return apply_overrides(TrainConfig(), values)
 
 
 def untrained_checkpoint(data_dir, path):

@@ -2,10 +2,9 @@
 import pytest
 import torch
 
-from cli_helpers import (TINY_MODEL, depth_in_millimetres, run_cli, write_tiny_config,
+from cli_helpers import (depth_in_millimetres, run_cli, tiny_config, write_tiny_config,
                          write_tiny_data)
 from nassd.checkpoint import load_checkpoint
-from nassd.config import TrainConfig, apply_overrides
 from nassd.logging_utils import read_csv_log
 from nassd.train import NonFiniteLossError, train
 
@@ -13,15 +12,6 @@ from nassd.train import NonFiniteLossError, train
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     return write_tiny_data(tmp_path_factory.mktemp("tiny_data"))
-
-
-def tiny_config(data_dir, out_dir, **overrides) -> TrainConfig:
-    # CPU: exact repeatability needs deterministic kernels (cuDNN backward is not).
-    values = {f"model.{k}": v for k, v in TINY_MODEL.items()}
-    values.update({"data.path": str(data_dir), "data.batch_size": 2, "data.crop": [32, 32],
-                   "ops": "reference", "out_dir": str(out_dir), "log_every": 1,
-                   "ckpt_every": 2, "device": "cpu", **overrides})
-    return apply_overrides(TrainConfig(), values)
 
 
 def test_kill_and_resume_continues_the_same_losses(data_dir, tmp_path):
