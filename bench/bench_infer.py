@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 from typing import Dict, List, Optional
 
@@ -34,7 +33,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
-from bench_train import TINY, Timer, _free, _is_oom, make_batch, parse_size  # noqa: E402
+from bench_train import (TINY, _free, _is_oom, make_batch, median_ms_and_peak,  # noqa: E402
+                         parse_size)
 
 from nassd.models import MVDNet  # noqa: E402
 from nassd.models.inference import (DEPTH_TOLERANCE, FastInference, agrees,  # noqa: E402
@@ -83,21 +83,15 @@ def run_one(setting: str, dtype: str, size, args, device: torch.device,
                                backend=args.compile_backend, time_stages=True, **SETTINGS[setting])
         ref, src, K, T, _, _ = make_batch(width, height, batch, args.views, device,
                                           planes=args.planes)
-        for _ in range(args.warmup):
-            runner(ref, src, K, T)
-        runner.reset_stage_times()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-            torch.cuda.reset_peak_memory_stats(device)
-        times = []
-        for _ in range(args.iters):
-            with Timer(device) as t:
-                out = runner(ref, src, K, T)
-            times.append(t.ms)
-        row["step_ms"] = statistics.median(times)
+        outputs = []
+
+        def forward():
+            outputs[:] = [runner(ref, src, K, T)]
+
+        row["step_ms"], row["peak_mb"] = median_ms_and_peak(
+            forward, device, args.warmup, args.iters, after_warmup=runner.reset_stage_times)
+        out = outputs[0]
         row["stages_ms"] = runner.stage_times(skip=0)
-        if device.type == "cuda":
-            row["peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
         if runner.fallback_reason:
             row["status"] = f"eager fallback: {runner.fallback_reason}"
         depth = out.final_depth.float()

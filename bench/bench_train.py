@@ -128,6 +128,27 @@ class Timer:
             self.ms = 1e3 * (time.perf_counter() - self.t0)
 
 
+def median_ms_and_peak(fn, device: torch.device, warmup: int, iters: int,
+                       after_warmup=None) -> Tuple[float, Optional[float]]:
+    """Median milliseconds of ``iters`` calls of ``fn`` after ``warmup`` untimed ones, and the
+    peak MiB allocated during the timed calls (CUDA; None on the CPU). ``after_warmup`` runs
+    between the two (e.g. to reset counters the warm-up filled)."""
+    for _ in range(warmup):
+        fn()
+    if after_warmup is not None:
+        after_warmup()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(iters):
+        with Timer(device) as t:
+            fn()
+        times.append(t.ms)
+    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
+    return statistics.median(times), peak
+
+
 def _is_oom(exc: BaseException) -> bool:
     oom = getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError
     return isinstance(exc, oom) or "out of memory" in str(exc).lower()
@@ -193,19 +214,7 @@ def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
             optim.step()
 
         model.train(not inference)
-        for _ in range(args.warmup):
-            step()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-            torch.cuda.reset_peak_memory_stats(device)
-        times = []
-        for _ in range(args.steps):
-            with Timer(device) as t:
-                step()
-            times.append(t.ms)
-        row["step_ms"] = statistics.median(times)
-        if device.type == "cuda":
-            row["peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+        row["step_ms"], row["peak_mb"] = median_ms_and_peak(step, device, args.warmup, args.steps)
     except (RuntimeError, torch.cuda.OutOfMemoryError) as exc:  # noqa: B014 (OOM subclasses)
         if not _is_oom(exc):
             row["status"] = f"error: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
