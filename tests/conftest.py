@@ -38,7 +38,9 @@ def noncontiguous(x: torch.Tensor) -> torch.Tensor:
 
 @pytest.fixture
 def fresh_seed():
-    """A new seed on every run, printed so that a failure can be replayed with it."""
-    seed = int.from_bytes(os.urandom(4), "little")
+    """A new seed on every run, printed so that a failure can be replayed with it
+    (NASSD_SEED=<seed> pytest ... runs every test with that seed)."""
+    replay = os.environ.get("NASSD_SEED")
+    seed = int(replay) if replay else int.from_bytes(os.urandom(4), "little")
     print(f"fresh seed: {seed}")
     return seed

@@ -54,7 +54,9 @@ class TestSoftArgminDepth:
         (got,) = torch.autograd.grad(nassd_ext.soft_argmin_depth(cost, depths, 4), cost, grad)
         (expected,) = torch.autograd.grad(reference.soft_argmin_depth(cost, depths, 4), cost, grad)
         assert got.dtype == dtype and got.shape == cost.shape
-        scale = expected.abs().max().item()  # gradients scale with depth^2: compare relative
+        # Gradients scale with depth^2: compare relative. When the mass sits on the plane at
+        # infinity the clamp passes no gradient and both must be zero (scale 1).
+        scale = expected.abs().max().item() or 1.0
         torch.testing.assert_close(got / scale, expected / scale, **TOL[dtype])
 
     def test_two_plane_mixture_is_harmonic(self, device):
