@@ -94,10 +94,11 @@ class LiveTensors(TorchDispatchMode):
     def __init__(self, parts: PartTracker):
         super().__init__()
         self.parts, self.phase = parts, "forward"
-        self.live: Dict[int, tuple] = {}  # storage id -> (weak ref, bytes, part)
+        self.live: Dict[int, tuple] = {}  # storage id -> (weak ref, bytes, part, what made it)
         self.bytes = 0
         self.peak = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
         self.at_peak: Dict[str, Dict[str, int]] = {}  # phase -> live bytes by allocating part
+        self.largest_at_peak: Dict[str, List[tuple]] = {}  # phase -> [(bytes, part, what)]
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
@@ -106,18 +107,22 @@ class LiveTensors(TorchDispatchMode):
                 storage = t.untyped_storage()
                 key = storage._cdata
                 if key not in self.live or self.live[key][0].expired():
-                    self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.parts.now)
+                    what = f"{func.__name__} {tuple(t.shape)} {str(t.dtype)[6:]}"
+                    self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.parts.now,
+                                      what)
         self._update()
         return out
 
     def _update(self) -> None:
-        gone = [k for k, (ref, _, _) in self.live.items() if ref.expired()]
+        gone = [k for k, (ref, *_) in self.live.items() if ref.expired()]
         for k in gone:
             del self.live[k]
-        self.bytes = sum(n for _, n, _ in self.live.values())
+        self.bytes = sum(n for _, n, *_ in self.live.values())
         if self.bytes > self.peak[self.phase][0]:
             self.peak[self.phase] = (self.bytes, self.parts.now)
             self.at_peak[self.phase] = self._by_part()
+            self.largest_at_peak[self.phase] = sorted(
+                ((n, part, what) for _, n, part, what in self.live.values()), reverse=True)[:12]
 
     def held_by_part(self) -> Dict[str, int]:
         self._update()
@@ -125,7 +130,7 @@ class LiveTensors(TorchDispatchMode):
 
     def _by_part(self) -> Dict[str, int]:
         held = defaultdict(int)
-        for _, n, part in self.live.values():
+        for _, n, part, _ in self.live.values():
             held[part] += n
         return held
 
@@ -181,7 +186,9 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
                peak_backward_mb=live.peak["backward"][0] / MB,
                peak_backward_at=live.peak["backward"][1],
                at_peak_forward_mb={k: v / MB for k, v in live.at_peak["forward"].items()},
-               at_peak_backward_mb={k: v / MB for k, v in live.at_peak["backward"].items()})
+               at_peak_backward_mb={k: v / MB for k, v in live.at_peak["backward"].items()},
+               largest_at_peak={phase: [(n / MB, part, what) for n, part, what in rows]
+                                for phase, rows in live.largest_at_peak.items()})
     row["peak_mb"] = max(row["peak_forward_mb"], row["peak_backward_mb"])
     if device.type == "cuda":
         row["cuda_max_allocated_mb"] = (torch.cuda.max_memory_allocated(device) - base) / MB
@@ -198,7 +205,7 @@ def _no_value_checks():
         torch.compiler._is_compiling_flag = flag
 
 
-def format_row(row: Dict) -> str:
+def format_row(row: Dict, largest: int = 0) -> str:
     names = [p for p in PARTS + ("mvdnet", "backward")
              if any(p in row[c] for c in ("saved_mb", "held_mb", "at_peak_backward_mb"))]
     columns = ("saved_mb", "held_mb", "at_peak_forward_mb", "at_peak_backward_mb")
@@ -212,6 +219,11 @@ def format_row(row: Dict) -> str:
     lines.append(f"  peak of live tensors: forward {row['peak_forward_mb']:.0f} MiB (in "
                  f"{row['peak_forward_at']}), backward {row['peak_backward_mb']:.0f} MiB (in "
                  f"{row['peak_backward_at']})")
+    if largest:
+        for phase in ("forward", "backward"):
+            lines.append(f"  largest tensors live at the {phase} peak (MiB, part, the op that made it):")
+            lines += [f"    {n:>8.0f}  {part:<12} {what}"
+                      for n, part, what in row["largest_at_peak"].get(phase, [])[:largest]]
     if "cuda_max_allocated_mb" in row:
         lines.append(f"  torch.cuda.max_memory_allocated: {row['cuda_max_allocated_mb']:.0f} MiB")
     return "\n".join(lines)
@@ -229,6 +241,8 @@ def main(argv=None) -> List[Dict]:
     parser.add_argument("--planes", type=int, default=64)
     parser.add_argument("--views", type=int, default=1)
     parser.add_argument("--tiny", action="store_true", help="small widths (tests)")
+    parser.add_argument("--largest", type=int, default=0, metavar="N",
+                        help="also list the N largest tensors live at each peak")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -239,7 +253,7 @@ def main(argv=None) -> List[Dict]:
             row = probe(setting, dtype_name, size, args)
             row.update(torch=torch.__version__, planes=args.planes, views=args.views)
             rows.append(row)
-            print(format_row(row), flush=True)
+            print(format_row(row, args.largest), flush=True)
     if args.json:
         tmp = f"{args.json}.tmp"
         with open(tmp, "w") as f:
