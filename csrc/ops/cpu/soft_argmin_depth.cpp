@@ -2,13 +2,16 @@
 // and of its backward op. With l_k the cost of plane k upsampled bilinearly to an image pixel,
 // p_k = softmax_k(l_k), w_k = 1 / z_k and E = sum_k p_k w_k, the depth is 1 / max(E, floor).
 //
-// Nothing of size (B,D,H,W) is stored: each image row keeps only its per-pixel max, sum and
-// expectation while the planes are walked (twice forward: max, then sum; three times backward:
-// max, sum, gradient), and the upsampled cost is recomputed from the four taps every time.
-// The backward scatters dL/dl_k into the taps (the adjoint of the upsampling): image rows
-// [f i, f i + f) write the low-resolution rows i and i + 1 only, so the bands of even i run in
-// parallel, then those of odd i, and no two threads ever write the same element (no atomics,
-// the same result for any number of threads).
+// Nothing of size (B,D,H,W) is stored. Work goes by bands: the image rows [f i, f i + f) read
+// the low-resolution rows i and i + 1 only, so each band first interpolates those two rows of
+// every plane along the image's width (2 D W values), and each image row of the band is then
+// one multiply-add per plane and pixel; its D W exponentials are kept in a scratch row and
+// serve the sum, the expectation and (backward) the gradient. The backward gathers dL/dl_k of
+// the band into the two horizontally interpolated rows (the adjoint of the vertical step) and
+// scatters them to the taps once per band (the adjoint of the horizontal step). Band i writes
+// the low-resolution rows i and i + 1 only, so the bands of even i run in parallel, then those
+// of odd i, and no two threads ever write the same element (no atomics, the same result for
+// any number of threads).
 #include "ops/soft_argmin_depth.h"
 
 #include <ATen/ATen.h>
@@ -19,52 +22,99 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <bit>
 #include <limits>
 #include <vector>
 
 namespace nassd {
 namespace {
 
-// One sample's planes and the horizontal taps shared by every row.
+// exp(x) for x <= 0 (softmax terms l - max), as a branch-free loop body the compiler vectorises
+// (std::exp is a scalar library call): x = n ln2 + r with |r| <= ln2 / 2, exp(r) by its Taylor
+// series to r^7 (relative error < 1e-8, below float's 6e-8), 2^n assembled in the exponent bits.
+// Below 2^-125 the result is 0: next to the softmax's largest term, 1, it is invisible.
+inline float exp_nonpositive(float x) {
+  // Round to nearest by adding and subtracting 1.5 * 2^23 (no rounding instruction in SSE2).
+  const float n = (x * 1.44269504088896341f + 12582912.f) - 12582912.f;
+  const float r = (x - n * 0.693359375f) + n * 2.12194440e-4f;  // ln2 in two parts (Cody-Waite)
+  float p = 1.f / 5040.f;
+  p = p * r + 1.f / 720.f;
+  p = p * r + 1.f / 120.f;
+  p = p * r + 1.f / 24.f;
+  p = p * r + 1.f / 6.f;
+  p = p * r + 0.5f;
+  p = p * r + 1.f;
+  p = p * r + 1.f;
+  // Integer selects only: a float comparison may trap, which keeps the loop from vectorising.
+  const int32_t ni = static_cast<int32_t>(n);
+  const int32_t keep = ni >= -125 ? -1 : 0;  // exp(x) < 2^-125 is dropped (x < -86.6)
+  const int32_t bits = ((ni < -126 ? -126 : ni) + 127) << 23;
+  return p * std::bit_cast<float>(bits & keep);
+}
+inline double exp_nonpositive(double x) { return std::exp(x); }
+
+// One sample's planes and the horizontal taps shared by every row, with a band's scratch.
 template <typename scalar_t, typename T>
-struct Planes {
+struct Band {
   const scalar_t* cost;  // (D,h,w) of one sample
   const T* inv;          // (D) inverse depths of that sample
-  int64_t D, h, w;
+  int64_t D, h, w, W;
   const std::vector<Tap<T>>& taps_u;  // one per image column
+  std::vector<T> top, bottom;  // (D,W): rows i0 and i1 of every plane, interpolated along u
+  std::vector<T> e;            // (D,W): exp(l_k - m) of the current image row
+  std::vector<T> m, s, E;      // (W): max, sum of exponentials and expectation per pixel
 
-  // l_k at every pixel of the image row with vertical tap ty, written to l[0..W).
-  void row(int64_t k, const Tap<T>& ty, T* l) const {
-    const scalar_t* r0 = cost + (k * h + ty.i0) * w;
-    const scalar_t* r1 = cost + (k * h + ty.i1) * w;
-    for (size_t U = 0; U < taps_u.size(); ++U) {
-      const Tap<T>& tx = taps_u[U];
-      const T top = static_cast<T>(r0[tx.i0]) * (1 - tx.t) + static_cast<T>(r0[tx.i1]) * tx.t;
-      const T bottom = static_cast<T>(r1[tx.i0]) * (1 - tx.t) + static_cast<T>(r1[tx.i1]) * tx.t;
-      l[U] = top * (1 - ty.t) + bottom * ty.t;
+  Band(const std::vector<Tap<T>>& taps, int64_t D_, int64_t h_, int64_t w_)
+      : cost(nullptr), inv(nullptr), D(D_), h(h_), w(w_), W(static_cast<int64_t>(taps.size())),
+        taps_u(taps), top(D_ * W), bottom(D_ * W), e(D_ * W), m(W), s(W), E(W) {}
+
+  // Interpolates the low-resolution rows i0 and i1 of every plane along the width.
+  void load(int64_t i0, int64_t i1) {
+    for (int64_t k = 0; k < D; ++k) {
+      const scalar_t* r0 = cost + (k * h + i0) * w;
+      const scalar_t* r1 = cost + (k * h + i1) * w;
+      T* t0 = top.data() + k * W;
+      T* t1 = bottom.data() + k * W;
+      for (int64_t U = 0; U < W; ++U) {
+        const Tap<T>& tx = taps_u[U];
+        t0[U] = static_cast<T>(r0[tx.i0]) * (1 - tx.t) + static_cast<T>(r0[tx.i1]) * tx.t;
+        t1[U] = static_cast<T>(r1[tx.i0]) * (1 - tx.t) + static_cast<T>(r1[tx.i1]) * tx.t;
+      }
     }
   }
 
-  // The softmax statistics of one image row: max m, sum s = sum_k exp(l_k - m) and the
-  // expectation E = sum_k exp(l_k - m) w_k / s. l is scratch of W values.
-  void statistics(const Tap<T>& ty, T* l, T* m, T* s, T* E) const {
-    const size_t W = taps_u.size();
-    std::fill(m, m + W, -std::numeric_limits<T>::infinity());
-    std::fill(s, s + W, T(0));
-    std::fill(E, E + W, T(0));
+  // The softmax of one image row at vertical weight t: e = exp(l - m), s, and E = sum e w / s.
+  // The rows are distinct buffers (__restrict): the loops over U vectorise.
+  void statistics(T t) {
+    T* __restrict mp = m.data();
+    T* __restrict sp = s.data();
+    T* __restrict Ep = E.data();
+    std::fill(mp, mp + W, -std::numeric_limits<T>::infinity());
+    std::fill(sp, sp + W, T(0));
+    std::fill(Ep, Ep + W, T(0));
     for (int64_t k = 0; k < D; ++k) {
-      row(k, ty, l);
-      for (size_t U = 0; U < W; ++U) m[U] = std::max(m[U], l[U]);
-    }
-    for (int64_t k = 0; k < D; ++k) {
-      row(k, ty, l);
-      for (size_t U = 0; U < W; ++U) {
-        const T e = std::exp(l[U] - m[U]);
-        s[U] += e;
-        E[U] += e * inv[k];
+      const T* __restrict t0 = top.data() + k * W;
+      const T* __restrict t1 = bottom.data() + k * W;
+      T* __restrict l = e.data() + k * W;
+      for (int64_t U = 0; U < W; ++U) {
+        const T v = t0[U] * (1 - t) + t1[U] * t;
+        const T old = mp[U];
+        l[U] = v;
+        mp[U] = v > old ? v : old;
       }
     }
-    for (size_t U = 0; U < W; ++U) E[U] /= s[U];
+    for (int64_t k = 0; k < D; ++k) {
+      T* __restrict ek = e.data() + k * W;
+      const T wk = inv[k];
+      for (int64_t U = 0; U < W; ++U) {
+        const T x = exp_nonpositive(ek[U] - mp[U]);
+        ek[U] = x;
+        sp[U] += x;
+        Ep[U] += x * wk;
+      }
+    }
+    for (int64_t U = 0; U < W; ++U) Ep[U] /= sp[U];
   }
 };
 
@@ -103,15 +153,20 @@ at::Tensor soft_argmin_depth_cpu(const at::Tensor& cost_in, const at::Tensor& de
     const scalar_t* cp = cost.const_data_ptr<scalar_t>();
     const T* ip = inv.const_data_ptr<T>();
     T* dp = depth.mutable_data_ptr<T>();
-    at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
-      std::vector<T> l(W), m(W), s(W), E(W);
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t b = r / H, V = r % H;
-        const Planes<scalar_t, T> planes{cp + b * D * h * w, ip + b * D, D, h, w, taps_u};
-        planes.statistics(upsample_tap<T>(V, factor, h), l.data(), m.data(), s.data(), E.data());
-        const T floor = inverse_floor(ip + b * D, D);
-        T* out = dp + r * W;
-        for (int64_t U = 0; U < W; ++U) out[U] = T(1) / std::max(E[U], floor);
+    at::parallel_for(0, B * h, 1, [&](int64_t begin, int64_t end) {
+      Band<scalar_t, T> band(taps_u, D, h, w);
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t b = item / h, i = item % h;
+        band.cost = cp + b * D * h * w;
+        band.inv = ip + b * D;
+        const Tap<T> first = upsample_tap<T>(i * factor, factor, h);
+        band.load(first.i0, first.i1);
+        const T floor = inverse_floor(band.inv, D);
+        for (int64_t V = i * factor; V < (i + 1) * factor; ++V) {
+          band.statistics(upsample_tap<T>(V, factor, h).t);
+          T* out = dp + (b * H + V) * W;
+          for (int64_t U = 0; U < W; ++U) out[U] = T(1) / std::max(band.E[U], floor);
+        }
       }
     });
   });
@@ -148,34 +203,53 @@ at::Tensor soft_argmin_depth_backward_cpu(const at::Tensor& grad_in, const at::T
     const int64_t bands = (h + 1) / 2;  // bands of one parity per sample (at most)
     for (int64_t parity = 0; parity < 2; ++parity) {
       at::parallel_for(0, B * bands, 1, [&](int64_t begin, int64_t end) {
-        std::vector<T> l(W), m(W), s(W), E(W);
+        Band<scalar_t, T> band(taps_u, D, h, w);
+        // dL/d(top), dL/d(bottom) of the band: the vertical step's adjoint, summed over its rows.
+        std::vector<T> g_top(D * W), g_bottom(D * W);
         for (int64_t item = begin; item < end; ++item) {
           const int64_t b = item / bands, i = 2 * (item % bands) + parity;
           if (i >= h) continue;
-          const Planes<scalar_t, T> planes{cp + b * D * h * w, ip + b * D, D, h, w, taps_u};
-          const T floor = inverse_floor(ip + b * D, D);
-          T* gc = gcp + b * D * h * w;
+          band.cost = cp + b * D * h * w;
+          band.inv = ip + b * D;
+          const Tap<T> first = upsample_tap<T>(i * factor, factor, h);
+          band.load(first.i0, first.i1);
+          const T floor = inverse_floor(band.inv, D);
+          std::fill(g_top.begin(), g_top.end(), T(0));
+          std::fill(g_bottom.begin(), g_bottom.end(), T(0));
           for (int64_t V = i * factor; V < (i + 1) * factor; ++V) {
-            const Tap<T> ty = upsample_tap<T>(V, factor, h);
-            planes.statistics(ty, l.data(), m.data(), s.data(), E.data());
+            const T t = upsample_tap<T>(V, factor, h).t;
+            band.statistics(t);
             const T* g = gp + (b * H + V) * W;
+            T* __restrict a = band.s.data();  // s becomes a = dL/dE / s
             for (int64_t U = 0; U < W; ++U) {
-              // s becomes a = dL/dE / s.
-              s[U] = E[U] > floor ? -g[U] / (E[U] * E[U] * s[U]) : T(0);
+              const T E = band.E[U];
+              a[U] = E > floor ? -g[U] / (E * E * a[U]) : T(0);
             }
             for (int64_t k = 0; k < D; ++k) {
-              planes.row(k, ty, l.data());
-              T* r0 = gc + (k * h + ty.i0) * w;
-              T* r1 = gc + (k * h + ty.i1) * w;
+              const T* __restrict ek = band.e.data() + k * W;
+              const T* __restrict Ep = band.E.data();
+              T* __restrict gt = g_top.data() + k * W;
+              T* __restrict gb = g_bottom.data() + k * W;
+              const T wk = band.inv[k];
               for (int64_t U = 0; U < W; ++U) {
-                const T gl = s[U] * std::exp(l[U] - m[U]) * (ip[b * D + k] - E[U]);
-                const Tap<T>& tx = taps_u[U];
-                const T top = gl * (1 - ty.t), bottom = gl * ty.t;
-                r0[tx.i0] += top * (1 - tx.t);
-                r0[tx.i1] += top * tx.t;
-                r1[tx.i0] += bottom * (1 - tx.t);
-                r1[tx.i1] += bottom * tx.t;
+                const T gl = a[U] * ek[U] * (wk - Ep[U]);
+                gt[U] += gl * (1 - t);
+                gb[U] += gl * t;
               }
+            }
+          }
+          T* gc = gcp + b * D * h * w;
+          for (int64_t k = 0; k < D; ++k) {
+            T* r0 = gc + (k * h + first.i0) * w;
+            T* r1 = gc + (k * h + first.i1) * w;
+            const T* gt = g_top.data() + k * W;
+            const T* gb = g_bottom.data() + k * W;
+            for (int64_t U = 0; U < W; ++U) {
+              const Tap<T>& tx = taps_u[U];
+              r0[tx.i0] += gt[U] * (1 - tx.t);
+              r0[tx.i1] += gt[U] * tx.t;
+              r1[tx.i0] += gb[U] * (1 - tx.t);
+              r1[tx.i1] += gb[U] * tx.t;
             }
           }
         }
