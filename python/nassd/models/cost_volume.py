@@ -6,7 +6,8 @@ from typing import Optional, Tuple, Union
 import torch
 import torch.nn as nn
 
-from .backend import checkpointed, resolve_ops
+from .backend import checkpointed, compute_dtype, resolve_ops
+from .lean_layers import cost_head, residual_chain
 from .split_conv import sweep_conv3d
 
 
@@ -53,9 +54,11 @@ class CostAggregation(nn.Module):
     ``efficient`` computes the same function with fewer volumes: in concat mode the first
     convolution reads the reference features as 2D maps and only the warped source half as a
     volume (:func:`~nassd.models.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
-    under checkpointing dres1..dres4 are nested segments (:meth:`_through`), so only dres0's
-    and dres4's outputs are kept between forward and backward; and the features for NNet are
-    returned as the pair (dres0 output, dres4 output) instead of their concatenation.
+    under checkpointing dres1..dres4 and ``classify`` run as the layer groups of
+    :mod:`~nassd.models.lean_layers`, so only dres0's and dres4's outputs are kept between
+    forward and backward and their backwards free every volume as soon as it is used; and the
+    features for NNet are returned as the pair (dres0 output, dres4 output) instead of their
+    concatenation.
 
     Returns:
         cost (B,1,D,h,w) and features (B,2*channels,D,h,w) = [dres0 output; dres4 output], the
@@ -96,29 +99,18 @@ class CostAggregation(nn.Module):
             x = checkpointed(self.checkpoint, block, lambda t, b=block: b(t) + t, x)
         return x
 
-    def _through(self, i: int, x0: torch.Tensor) -> torch.Tensor:
-        """x_i = dres_i(x_{i-1}) + x_{i-1} from x0, as a segment holding x0 alone.
-
-        Each segment nests the one before, so backward keeps x0, one block's input and that
-        block's activations at a time (block i is recomputed 5 - i times).
-        """
-        if i == 0:
-            return x0
-
-        def body(t):
-            y = self._through(i - 1, t)
-            return self.dres[i - 1](y) + y
-
-        return checkpointed(self.checkpoint, self.dres[:i], body, x0)
-
     def forward(self, ref_feat: torch.Tensor, src_feat: torch.Tensor, K: torch.Tensor,
                 src_T_ref: torch.Tensor, depths: torch.Tensor
                 ) -> Tuple[torch.Tensor, Union[torch.Tensor, Tuple[torch.Tensor, torch.Tensor]]]:
         """ref_feat, src_feat (B,C,h,w); K (B,3,3) at the features' resolution; depths (B,D)."""
         ck = self.checkpoint
         x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref, depths)
-        x = self._through(len(self.dres), x0) if ck and self.efficient else self._residuals(x0)
-        cost = checkpointed(ck, self.classify, self.classify, x)
+        if ck and self.efficient and torch.is_grad_enabled():
+            x = residual_chain(self.dres, x0, compute_dtype(x0))
+            cost = cost_head(self.classify, x, compute_dtype(x))
+        else:
+            x = self._residuals(x0)
+            cost = checkpointed(ck, self.classify, self.classify, x)
         return cost, ((x0, x) if self.efficient else torch.cat([x0, x], 1))
 
 
