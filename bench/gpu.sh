@@ -18,7 +18,7 @@
 # Pipeline benchmarks after the op benchmark, each into extra.log and its own file: TRAIN_ARGS
 # runs bench/bench_train.py with them (train.json), INFER_ARGS bench/bench_infer.py (infer.json),
 # LOSS_ARGS bench/loss_curve.py (its data and runs in build/loss-curve; loss_curve.json and .png
-# into $OUT); unset, the step is skipped.
+# into $OUT), PROBE_ARGS bench/probe_memory.py on CUDA (probe.json); unset, the step is skipped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/build/gpu_out}
@@ -131,6 +131,12 @@ if [ -n "${LOSS_ARGS:-}" ]; then
   step loss "$OUT/extra.log" "${LOSS_TIMEOUT:-240}" "$PY" bench/loss_curve.py --device cuda \
     --out build/loss-curve $LOSS_ARGS || true
   cp build/loss-curve/loss_curve.json build/loss-curve/loss_curve.png "$OUT/" 2>/dev/null
+fi
+
+# shellcheck disable=SC2086
+if [ -n "${PROBE_ARGS:-}" ]; then
+  step probe "$OUT/extra.log" "${PROBE_TIMEOUT:-240}" "$PY" bench/probe_memory.py --device cuda \
+    --json "$OUT/probe.json" $PROBE_ARGS || true
 fi
 
 echo "== summary ($(head -1 "$OUT/gpu.txt"))"
