@@ -91,9 +91,14 @@ def test_cli_errors_name_the_problem(data_dir, tmp_path, capsys):
 
 @pytest.mark.parametrize("amp", ["bf16", "fp16"])
 def test_mixed_precision_trains_with_finite_losses(data_dir, tmp_path, amp):
-    result = train(tiny_config(data_dir, tmp_path / amp, steps=2, amp=amp,
-                               checkpoint_activations=True), progress=False)
+    import warnings
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = train(tiny_config(data_dir, tmp_path / amp, steps=2, amp=amp,
+                                   checkpoint_activations=True), progress=False)
     assert len(result.losses) == 2 and all(torch.isfinite(torch.tensor(result.losses)))
+    # A step GradScaler skips (fp16's first scales overflow) does not step the schedule either.
+    assert not [w for w in caught if "lr_scheduler.step()" in str(w.message)]
 
 
 def test_validation_picks_the_best_checkpoint(data_dir, tmp_path):

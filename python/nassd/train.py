@@ -415,12 +415,18 @@ class _Trainer:
             torch.nn.utils.clip_grad_norm_(
                 [p for p in self.model.parameters() if p.requires_grad], config.optim.grad_clip)
         self.updating = True
+        stepped = True
         if self.scaler is not None:
+            scale = self.scaler.get_scale()
             self.scaler.step(self.optimizer)
             self.scaler.update()
+            # update() lowers the scale exactly when step() skipped the update (inf/NaN
+            # gradients): the schedule then waits too, so that it counts updates made.
+            stepped = self.scaler.get_scale() >= scale
         else:
             self.optimizer.step()
-        self.scheduler.step()
+        if stepped:
+            self.scheduler.step()
         self.updating = False
         values = self.context.mean(torch.tensor([sums[k] for k in _TERMS] + [usable],
                                                 dtype=torch.float64)).tolist()
