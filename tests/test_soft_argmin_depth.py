@@ -57,7 +57,20 @@ class TestSoftArgminDepth:
         # Gradients scale with depth^2: compare relative. When the mass sits on the plane at
         # infinity the clamp passes no gradient and both must be zero (scale 1).
         scale = expected.abs().max().item() or 1.0
-        torch.testing.assert_close(got / scale, expected / scale, **TOL[dtype])
+        if dtype == torch.float64:
+            torch.testing.assert_close(got / scale, expected / scale, **TOL[dtype])
+            return
+        # dL/dl_k = a p_k (w_k - E) cancels where E is near a plane's w_k, so in float32 both
+        # the kernel and the reference can be off by far more than their inputs' rounding
+        # there. Both are held to the float64 truth on the same (rounded) inputs: the kernel
+        # no further from it than a few times the reference, or within the dtype's tolerance.
+        cost64 = cost.detach().double().requires_grad_(True)
+        (truth,) = torch.autograd.grad(reference.soft_argmin_depth(cost64, depths.double(), 4),
+                                       cost64, grad.double())
+        kernel_error = (got.double() - truth).abs().max().item() / scale
+        reference_error = (expected.double() - truth).abs().max().item() / scale
+        assert kernel_error <= max(4 * reference_error, TOL[dtype]["atol"]), \
+            (kernel_error, reference_error)
 
     def test_two_plane_mixture_is_harmonic(self, device):
         # Half the mass on z1 = 1 and half on z2 = 4: 1 / E[1/z] = 1.6, where E[z] would be 2.5.
