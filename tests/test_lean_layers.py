@@ -69,6 +69,12 @@ def test_chain_is_the_plain_blocks(device, fresh_seed, train, momentum):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
 
 
+def test_chain_names_a_block_it_cannot_run():
+    blocks = make_blocks(3, 2, 0)
+    with pytest.raises(ValueError, match="block 0 must be 3x3x3 convolutions from 4 to 4"):
+        residual_chain(blocks, torch.randn(1, 4, 3, 3, 3), torch.float32)
+
+
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
 def test_cost_head_is_the_plain_classify(device, fresh_seed, train):
     g = torch.Generator().manual_seed(fresh_seed)

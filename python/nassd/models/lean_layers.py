@@ -103,13 +103,12 @@ def _block_backward(block, x, params, mean2, invstd2, grad_y):
     del c2                                                             # c1, grad_c2
     r1 = _batch_norm(bn1, c1, g1, b1)[0].relu_()                       # + r1
     grad_w2 = conv_backward(grad_c2, r1, w2, **_CONV_ARGS, output_mask=[False, True, False])[1]
-    # The input gradient reads only the input's shape: x stands in for r1 when they agree
-    # (C -> C blocks), so r1 is freed first.
-    shape_of_r1 = x if x.shape == r1.shape else r1
     del r1
-    grad_r1 = conv_backward(grad_c2, shape_of_r1, w2, **_CONV_ARGS,
+    # The input gradient reads only the input's shape, which is x's (C -> C blocks, checked by
+    # residual_chain), so r1 is freed first.
+    grad_r1 = conv_backward(grad_c2, x, w2, **_CONV_ARGS,
                             output_mask=[True, False, False])[0]       # c1, grad_c2, grad_r1
-    del grad_c2, shape_of_r1
+    del grad_c2
     grad_r1.mul_(_bn_relu_mask(bn1, c1, g1, b1))                       # c1, grad_r1 (+ mask)
     grad_c1, grad_g1, grad_b1 = _batch_norm_backward(bn1, grad_r1, c1, g1, mean1, invstd1)
     del c1, grad_r1                                                    # grad_c1
@@ -167,6 +166,15 @@ def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor,
         y0: (B,C,D,h,w) the chain's input.
         dtype: the compute dtype (autocast's, else y0's).
     """
+    channels = y0.shape[1]
+    for i, block in enumerate(blocks):
+        (conv1, _), _, (conv2, _) = block
+        for conv in (conv1, conv2):
+            if (tuple(conv.weight.shape) != (channels, channels, 3, 3, 3) or conv.bias is not None
+                    or conv.stride != (1, 1, 1) or conv.padding != (1, 1, 1)):
+                raise ValueError(f"residual_chain: block {i} must be 3x3x3 convolutions from "
+                                 f"{channels} to {channels} channels (padding 1, no bias), got "
+                                 f"{conv}")
     params = [p for block in blocks for p in block_parameters(block, dtype)]
     chain = _Chain(blocks, params)
     y0 = y0.to(dtype).contiguous()
