@@ -28,12 +28,13 @@ Commands:
     python bench/study_drive.py ship RUN [--card h100]  export RUN's last checkpoint as the
                                                         shipped model (models/, bf16, <= 16 MB)
 
-CPU check of the whole loop at a tiny size (about 2 minutes a job on 2 cores; results under
-/tmp so nothing is filed in the repo):
+CPU check of the whole loop at a tiny size (tests/test_study.py runs it: two jobs of one run,
+each filed, then the report; nothing lands in the repo):
     export PYTHONPATH=.:python STUDY_BUILD=0 STUDY_SIZE=32x48 STUDY_SCENES=6 STUDY_PLANES=8 \
-        STUDY_BATCH=2 STUDY_LOADERS=0 STUDY_DEVICE=cpu STUDY_CONFIG=tiny.yaml  # small widths
+        STUDY_BATCH=2 STUDY_LOADERS=0 STUDY_DEVICE=cpu STUDY_CONFIG=tiny.yaml \
+        STUDY_WORK=/tmp/w STUDY_CARRIED=/tmp/c  # tiny.yaml: small widths
     OUT=/tmp/j1 bash bench/study_job.sh b_seed0 b 0 6 3
-    python bench/study_drive.py --results /tmp/r collect b_seed0 /tmp/j1   # then job 2, c, ...
+    python bench/study_drive.py --results /tmp/r --carried /tmp/c collect b_seed0 /tmp/j1
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def cmd_prepare(args) -> int:
 def cmd_next(args) -> int:
     done = results_of(args.results, args.card)
     for run, (setting, seed) in RUNS.items():
-        carried = DEVICE_DATA / "study" / run
+        carried = args.carried / run
         steps = done[run][-1]["steps"] if run in done else 0
         if steps >= args.total:
             print(f"{run}: done ({steps} steps)")
@@ -151,7 +152,7 @@ def cmd_collect(args) -> int:
     shutil.copy2(returned / "result.json", out / f"{name}.json")
     with tarfile.open(returned / "logs.tar.gz") as logs:
         logs.extractall(out / name, filter="data")
-    carried = DEVICE_DATA / "study" / args.run
+    carried = args.carried / args.run
     carried.mkdir(parents=True, exist_ok=True)
     for kind in ("checkpoint", "model"):
         parts = find_parts(returned, kind)
@@ -161,7 +162,7 @@ def cmd_collect(args) -> int:
             for part in parts:
                 shutil.copy2(part, carried / part.name)
     for target, source in STAGE2_FROM.items():
-        init_dir = DEVICE_DATA / "study" / target
+        init_dir = args.carried / target
         if source == args.run and result["steps"] == stage2_step(result["total_steps"]):
             # (c) starts from the stage-1 weights alone (float32: exactly these weights)
             with tempfile.TemporaryDirectory() as tmp:
@@ -180,7 +181,7 @@ def cmd_ship(args) -> int:
     rows = results_of(args.results, args.card).get(args.run)
     if not rows:
         raise SystemExit(f"no results of {args.run} for card {args.card}")
-    carried = DEVICE_DATA / "study" / args.run
+    carried = args.carried / args.run
     name = "model" if RUNS[args.run][0] == "c" else "checkpoint"
     with tempfile.TemporaryDirectory() as tmp:
         full = unpack_checkpoint(carried, Path(tmp) / "full.pt", name)
@@ -270,6 +271,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", type=Path, default=REPO / "bench" / "results",
                         help="where study-<card>/ folders are (default bench/results)")
+    parser.add_argument("--carried", type=Path, default=DEVICE_DATA / "study",
+                        help="the runs' carried folders (default .device_data/study; the "
+                             "job's STUDY_CARRIED)")
     sub = parser.add_subparsers(dest="command", required=True)
     prepare = sub.add_parser("prepare", help="copy the DeMoN samples and photos to .device_data")
     prepare.add_argument("--demon", type=Path,

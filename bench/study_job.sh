@@ -17,7 +17,9 @@
 # (600), STUDY_CONFIG (a YAML of extra settings, e.g. a small model), STUDY_PLANES (64),
 # STUDY_BATCH (3), STUDY_LOADERS (data loader processes, 6), STUDY_DEVICE (auto),
 # STUDY_WALL (seconds for the whole job, default 540), STUDY_RESERVE (seconds kept for
-# evaluation and packing, default 90), STUDY_BUILD=0 (use the extension already built).
+# evaluation and packing, default 90), STUDY_BUILD=0 (use the extension already built),
+# STUDY_WORK (the job's scratch and data, default build/study), STUDY_CARRIED (the carried
+# runs' folders, default .device_data/study; study_drive.py --carried).
 set -uo pipefail
 START=$SECONDS
 cd "$(dirname "$0")/.."
@@ -34,8 +36,9 @@ PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1
 [ -d .device_data/textures ] && export NASSD_TEXTURE_DIR="$PWD/.device_data/textures"
-WORK=build/study/$RUN
-CARRIED=.device_data/study/$RUN
+SCRATCH=${STUDY_WORK:-build/study}
+WORK=$SCRATCH/$RUN
+CARRIED=${STUDY_CARRIED:-.device_data/study}/$RUN
 SIZE=${STUDY_SIZE:-240x320}
 LOG=$WORK/job.log
 rm -rf "$WORK" && mkdir -p "$WORK"
@@ -49,10 +52,10 @@ if [ "${STUDY_BUILD:-1}" != 0 ]; then
   OUT=$PWD/build/study_build GPU_TESTS=0 GPU_BENCH=0 bash bench/gpu.sh || { echo "build failed"; exit 1; }
 fi
 echo "== $(elapsed) s: data"
-nassd synth build/study/data --scenes "${STUDY_SCENES:-600}" --views 3 --height "${SIZE%x*}" \
+nassd synth "$SCRATCH/data" --scenes "${STUDY_SCENES:-600}" --views 3 --height "${SIZE%x*}" \
   --width "${SIZE#*x}" --seed 0 --textures photo --workers "$(nproc)" || exit 1
 
-ARGS=(--dataset synthetic --data-path build/study/data --num-sources 2 --crop "$SIZE"
+ARGS=(--dataset synthetic --data-path "$SCRATCH/data" --num-sources 2 --crop "$SIZE"
       --batch-size "${STUDY_BATCH:-3}" --planes "${STUDY_PLANES:-64}" --mindepth 0.5
       --workers "${STUDY_LOADERS:-6}" --seed "$SEED"
       --set "data.scale_range=[1.0, 1.15]" --ckpt-every 250 --keep-last 1 --log-every 25
@@ -86,7 +89,7 @@ TRAIN_SECONDS=$((SECONDS - TRAIN_START))
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
 
 echo "== $(elapsed) s: evaluate $CKPT"
-EVAL=(--data "synthetic=build/study/data")
+EVAL=(--data "synthetic=$SCRATCH/data")
 [ -d .device_data/demon_samples ] && EVAL+=(--data "demon=.device_data/demon_samples")
 nassd evaluate --checkpoint "$CKPT" "${EVAL[@]}" --size "$SIZE" --batch-size 4 --no-progress \
   --device "${STUDY_DEVICE:-auto}" --out-dir "$WORK/eval" || exit 1
