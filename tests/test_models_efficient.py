@@ -133,3 +133,27 @@ def test_efficient_is_a_switch_of_the_same_parameters():
     model.configure(efficient=True)
     assert model.aggregation.efficient and model.nnet.efficient
     assert model.state_dict().keys() == state.keys()
+
+
+@pytest.mark.parametrize("efficient", [False, True], ids=["authors", "efficient"])
+def test_channels_last_weights_compute_the_same_function(device, fresh_seed, efficient):
+    # TrainConfig.channels_last (on by default on the CPU) only re-lays out the Conv3d weights.
+    from nassd.models.inference import to_channels_last_3d
+    inputs = [t.to(device) for t in random_inputs(2, 2, 32, 28, dtype=torch.float64,
+                                                 seed=fresh_seed % (1 << 30))]
+    results = []
+    for channels_last in (False, True):
+        model = tiny_mvdnet(num_planes=8, seed=fresh_seed, ops="fused", checkpoint=efficient,
+                            efficient=efficient).double().to(device).train()
+        if channels_last:
+            assert to_channels_last_3d(model) > 0
+            assert all(m.weight.is_contiguous(memory_format=torch.channels_last_3d)
+                       for m in model.modules() if isinstance(m, torch.nn.Conv3d))
+        results.append(_run(model, inputs))
+    (out0, g0, s0), (out1, g1, s1) = results
+    for name in ("depth_init", "depth", "normal"):
+        torch.testing.assert_close(getattr(out1, name), getattr(out0, name), atol=1e-9, rtol=1e-8)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], atol=1e-8, rtol=1e-7, msg=name)
+    for name in s0:
+        torch.testing.assert_close(s1[name], s0[name], atol=1e-12, rtol=1e-10, msg=name)

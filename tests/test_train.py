@@ -255,3 +255,17 @@ def test_workers_do_not_change_the_data(data_dir):
     for one, other in zip(batches[0], batches[2]):
         for key in one:
             assert torch.equal(one[key], other[key]), key
+
+
+def test_channels_last_is_the_cpu_default_and_a_switch(data_dir, tmp_path):
+    import torch.nn as nn
+    from nassd.train import build_model
+
+    def layouts(config, device):
+        return {m.weight.is_contiguous(memory_format=torch.channels_last_3d)
+                for m in build_model(config, device).modules() if isinstance(m, nn.Conv3d)}
+
+    config = tiny_config(data_dir, tmp_path)
+    assert config.channels_last is None and layouts(config, "cpu") == {True}
+    assert layouts(tiny_config(data_dir, tmp_path, channels_last=False), "cpu") == {False}
+    assert not config.channels_last_on("cuda") and config.channels_last_on("cpu")

@@ -105,6 +105,10 @@ class TrainConfig:
     # checkpointing; None: on when training on a GPU, where memory limits the resolution.
     efficient: Optional[bool] = None
     checkpoint_activations: Optional[bool] = None
+    # Conv3d weights stored channels-last (NDHWC), so the 3D activations follow; same values.
+    # None: on the CPU, where oneDNN's 3D convolutions train the demo model 1.5x faster so;
+    # off on a GPU, where it has not been measured for training.
+    channels_last: Optional[bool] = None
     accumulate: int = 1                   # micro-batches per optimizer step
     sync_bn: bool = False                 # SyncBatchNorm under DDP (CUDA only)
     init_from: Optional[str] = None       # stage-1 checkpoint that initialises stage 2
@@ -123,6 +127,11 @@ class TrainConfig:
         checkpoint = (on_gpu if self.checkpoint_activations is None
                       else bool(self.checkpoint_activations))
         return checkpoint, efficient
+
+    def channels_last_on(self, device) -> bool:
+        """Whether the Conv3d weights are laid out channels-last on ``device``."""
+        on_cpu = getattr(device, "type", str(device)) == "cpu"
+        return on_cpu if self.channels_last is None else bool(self.channels_last)
 
     @property
     def lr(self) -> float:

@@ -48,6 +48,7 @@ from .evaluate import evaluate_model, to_device
 from .logging_utils import TrainLogger
 from .losses import NASLoss, depth_mask
 from .models import NASModel
+from .models.inference import to_channels_last_3d
 from .precision import autocast, grad_scaler
 from .progress import TrainProgress
 
@@ -55,7 +56,7 @@ from .progress import TrainProgress
 # continuation is the same run.
 RESUMABLE_CHANGES = ("steps", "time_budget", "log_every", "ckpt_every", "keep_last", "val_every",
                      "val_samples", "device", "ops", "checkpoint_activations", "efficient",
-                     "out_dir",
+                     "channels_last", "out_dir",
                      "skip_nonfinite")
 _TERMS = ("total", "depth", "depth_init", "normal", "consistency")
 # --skip-nonfinite gives up after this many skipped steps in a row: the model or the data is broken.
@@ -89,8 +90,11 @@ def build_model(config: TrainConfig, device="cpu") -> NASModel:
     device: :meth:`TrainConfig.memory`); its initial weights follow from ``config.seed``."""
     torch.manual_seed(config.seed)
     checkpoint, efficient = config.memory(device)
-    return NASModel.build(**config.model.build_kwargs(), ops=config.ops, checkpoint=checkpoint,
-                          efficient=efficient)
+    model = NASModel.build(**config.model.build_kwargs(), ops=config.ops, checkpoint=checkpoint,
+                           efficient=efficient)
+    if config.channels_last_on(device):
+        to_channels_last_3d(model)
+    return model
 
 
 def lr_factor(config: TrainConfig, step: int) -> float:
@@ -546,6 +550,9 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--efficient", action=argparse.BooleanOptionalAction, default=None,
                         help="MVDNet's memory-efficient formulation of the same function "
                              "(default: on a GPU)")
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                        help="store the 3D convolutions' weights channels-last, same values "
+                             "(default: on the CPU)")
     parser.add_argument("--device", help="auto (default), cpu, cuda, cuda:1, ...")
     parser.add_argument("--sync-bn", action="store_true", default=None,
                         help="SyncBatchNorm across DDP processes (CUDA)")
@@ -577,7 +584,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
         "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
         "checkpoint_activations": args.checkpoint_activations, "efficient": args.efficient,
-        "device": args.device,
+        "channels_last": args.channels_last, "device": args.device,
         "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
         "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
         "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,

@@ -148,7 +148,7 @@ class _ResidualBlock(torch.autograd.Function):
         for j in range(i):  # the block's input, recomputed from y0
             x = _block_forward(chain.blocks[j], x, chain.params[j])[0]
         grad_x, grads = _block_backward(chain.blocks[i], x, params, mean2, invstd2,
-                                        grad_y.contiguous())
+                                        grad_y)
         return (None, None, None, grad_x, *grads)
 
 
@@ -177,7 +177,7 @@ def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor,
                                  f"{conv}")
     params = [p for block in blocks for p in block_parameters(block, dtype)]
     chain = _Chain(blocks, params)
-    y0 = y0.to(dtype).contiguous()
+    y0 = y0.to(dtype)
     y = y0
     for i in range(len(blocks)):
         y = _ResidualBlock.apply(chain, i, y0, y, *chain.params[i])
@@ -209,7 +209,7 @@ class _CostHead(torch.autograd.Function):
         conv_backward = torch.ops.aten.convolution_backward
         c = F.conv3d(x, w1, padding=1)
         r, mean, invstd = _batch_norm(bn, c, g, b)
-        grad_r, grad_w2, _ = conv_backward(grad_out.contiguous(), r.relu_(), w2, **_CONV_ARGS,
+        grad_r, grad_w2, _ = conv_backward(grad_out, r.relu_(), w2, **_CONV_ARGS,
                                            output_mask=[True, True, False])  # c, r, grad_r
         del r
         grad_r.mul_(_bn_relu_mask(bn, c, g, b))                              # c, grad_r (+ mask)
@@ -224,5 +224,5 @@ def cost_head(head: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -> torch
     """DPSNet's ``classify`` = ``[convbn_3d(C, C), ReLU, Conv3d(C, 1)]`` on x, with the backward
     of the module doc. Returns (B,1,D,h,w) in ``dtype``."""
     (conv1, bn), _, conv2 = head
-    return _CostHead.apply(head, x.to(dtype).contiguous(), conv1.weight.to(dtype), bn.weight,
+    return _CostHead.apply(head, x.to(dtype), conv1.weight.to(dtype), bn.weight,
                            bn.bias, conv2.weight.to(dtype))
