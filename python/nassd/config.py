@@ -106,7 +106,8 @@ class TrainConfig:
     efficient: Optional[bool] = None
     checkpoint_activations: Optional[bool] = None
     # Conv3d weights stored channels-last (NDHWC), so the 3D activations follow; same values.
-    # None: on the CPU, where oneDNN's 3D convolutions train the demo model 1.5x faster so;
+    # None: on the CPU, where oneDNN's 3D convolutions train the demo model 1.45x faster so
+    # (bench/bench_cpu_train.py);
     # off on a GPU, where it has not been measured for training.
     channels_last: Optional[bool] = None
     accumulate: int = 1                   # micro-batches per optimizer step
