@@ -78,6 +78,27 @@ def _batch_norm_backward(bn: nn.BatchNorm3d, grad, x, weight, mean, invstd):
         [True, True, True])
 
 
+def _bn_relu_mask(bn, c, weight, bias):
+    """1 where ``relu(bn(c))`` passes its gradient, else 0 (one new volume, c's dtype)."""
+    return _batch_norm(bn, c, weight, bias)[0].clamp_(min=0).sign_()
+
+
+def _conv_bn_relu_backward(bn, x, weight, bn_weight, bn_bias, mean, invstd, held):
+    """(dL/dx, dL/dweight, dL/dbn_weight, dL/dbn_bias) of ``relu(bn(conv3d(x, weight)))``.
+
+    ``held`` = [conv output, dL/d(ReLU output)], handed over: the caller keeps no reference,
+    so each volume is freed here as soon as it has been used (volumes alive besides x: the two,
+    plus the ReLU mask, then BN's input gradient alone).
+    """
+    c, grad_r = held.pop(0), held.pop(0)
+    grad_r.mul_(_bn_relu_mask(bn, c, bn_weight, bn_bias))
+    grad_c, grad_g, grad_b = _batch_norm_backward(bn, grad_r, c, bn_weight, mean, invstd)
+    del c, grad_r
+    grad_x, grad_w, _ = torch.ops.aten.convolution_backward(
+        grad_c, x, weight, **_CONV_ARGS, output_mask=[True, True, False])
+    return grad_x, grad_w, grad_g, grad_b
+
+
 def _block_forward(block, x, params, update=False):
     """(y, BN2's mean and invstd) of one block."""
     bn1, bn2 = _layers(block)
@@ -109,11 +130,10 @@ def _block_backward(block, x, params, mean2, invstd2, grad_y):
     grad_r1 = conv_backward(grad_c2, x, w2, **_CONV_ARGS,
                             output_mask=[True, False, False])[0]       # c1, grad_c2, grad_r1
     del grad_c2
-    grad_r1.mul_(_bn_relu_mask(bn1, c1, g1, b1))                       # c1, grad_r1 (+ mask)
-    grad_c1, grad_g1, grad_b1 = _batch_norm_backward(bn1, grad_r1, c1, g1, mean1, invstd1)
-    del c1, grad_r1                                                    # grad_c1
-    grad_x, grad_w1, _ = conv_backward(grad_c1, x, w1, **_CONV_ARGS,
-                                       output_mask=[True, True, False])
+    held = [c1, grad_r1]
+    del c1, grad_r1
+    grad_x, grad_w1, grad_g1, grad_b1 = _conv_bn_relu_backward(bn1, x, w1, g1, b1, mean1,
+                                                               invstd1, held)
     return grad_x.add_(grad_y), [grad_w1, grad_g1, grad_b1, grad_w2, grad_g2, grad_b2]
 
 
@@ -150,11 +170,6 @@ class _ResidualBlock(torch.autograd.Function):
         grad_x, grads = _block_backward(chain.blocks[i], x, params, mean2, invstd2,
                                         grad_y)
         return (None, None, None, grad_x, *grads)
-
-
-def _bn_relu_mask(bn, c, weight, bias):
-    """1 where ``relu(bn(c))`` passes its gradient, else 0 (one new volume, c's dtype)."""
-    return _batch_norm(bn, c, weight, bias)[0].clamp_(min=0).sign_()
 
 
 def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor,
@@ -211,12 +226,10 @@ class _CostHead(torch.autograd.Function):
         r, mean, invstd = _batch_norm(bn, c, g, b)
         grad_r, grad_w2, _ = conv_backward(grad_out, r.relu_(), w2, **_CONV_ARGS,
                                            output_mask=[True, True, False])  # c, r, grad_r
-        del r
-        grad_r.mul_(_bn_relu_mask(bn, c, g, b))                              # c, grad_r (+ mask)
-        grad_c, grad_g, grad_b = _batch_norm_backward(bn, grad_r, c, g, mean, invstd)
-        del c, grad_r                                                        # grad_c
-        grad_x, grad_w1, _ = conv_backward(grad_c, x, w1, **_CONV_ARGS,
-                                           output_mask=[True, True, False])
+        held = [c, grad_r]
+        del r, c, grad_r
+        grad_x, grad_w1, grad_g, grad_b = _conv_bn_relu_backward(bn, x, w1, g, b, mean, invstd,
+                                                                 held)
         return None, grad_x, grad_w1, grad_g, grad_b, grad_w2
 
 
