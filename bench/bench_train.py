@@ -7,7 +7,8 @@ random images with a small camera motion. Settings:
 - ``efficient``: fused ops + activation checkpointing + the efficient formulation
   (``MVDNet(efficient=True)``: split first convolutions, nested recompute segments);
 - ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16).
-Switches plain PyTorch has (``--cudnn-benchmark``) apply to every row of a run alike.
+Switches plain PyTorch has (``--cudnn-benchmark``, ``--channels-last``) apply to every row of a
+run alike.
 
 By default every size runs ``authors:fp32 efficient:fp32 efficient:bf16 torch_best:bf16``, and
 640x480 ``torch_best:fp32`` too. ``authors`` is skipped (status ``skipped``) where its memory,
@@ -50,6 +51,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 from nassd.losses import NASLoss  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
+from nassd.models.inference import to_channels_last_3d  # noqa: E402
 
 SETTINGS = {  # name: (ops, checkpoint, efficient formulation)
     "authors": ("reference", False, False),
@@ -195,6 +197,8 @@ def run_one(setting: str, dtype_name: str, size: Tuple[int, int, int], args,
         widths = TINY if args.tiny else {}
         model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
                        efficient=efficient, **widths).to(device)
+        if args.channels_last:
+            to_channels_last_3d(model)
         loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
         optim = torch.optim.Adam(model.parameters(), lr=2e-4)
         state.update(model=model, optim=optim)
@@ -273,6 +277,9 @@ def main(argv=None) -> List[Dict]:
                              f"default sizes also torch_best:fp32 at 640x480)")
     parser.add_argument("--cudnn-benchmark", action="store_true",
                         help="torch.backends.cudnn.benchmark = True (for every row)")
+    parser.add_argument("--channels-last", action="store_true",
+                        help="Conv3d weights channels-last, as TrainConfig.channels_last (for "
+                             "every row)")
     parser.add_argument("--no-train", action="store_true", help="skip the training steps")
     parser.add_argument("--no-inference", action="store_true", help="skip the inference runs")
     parser.add_argument("--inference-size", type=parse_size, default=parse_size("640x480:1"))
@@ -291,10 +298,11 @@ def main(argv=None) -> List[Dict]:
     facts = {"card": card, "torch": torch.__version__, "commit": _timing.git_commit(),
              "command": "python bench/bench_train.py " + " ".join(
                  argv if argv is not None else sys.argv[1:]),
-             "cudnn_benchmark": args.cudnn_benchmark}
+             "cudnn_benchmark": args.cudnn_benchmark, "channels_last": args.channels_last}
     print(f"NAS training step on {card}; torch {torch.__version__}; commit {facts['commit']}; "
           f"{args.views} source view(s), {args.planes} planes{', tiny widths' if args.tiny else ''}"
-          f"{', cudnn.benchmark' if args.cudnn_benchmark else ''}", flush=True)
+          f"{', cudnn.benchmark' if args.cudnn_benchmark else ''}"
+          f"{', channels-last 3D weights' if args.channels_last else ''}", flush=True)
     jobs = [] if args.no_train else [(s, d, size, False) for size in (args.sizes or [
         parse_size(t) for t in DEFAULT_SIZES]) for s, d in combos_at(size, args)]
     if not args.no_inference:
