@@ -16,7 +16,8 @@
 # split the work: GPU_BENCH=0 (build + tests), then GPU_TESTS=0 GPU_BENCH=0 GPU_SANITIZER=1
 # (memcheck + racecheck; the build is incremental), then GPU_TESTS=0 (benchmark).
 # Pipeline benchmarks after the op benchmark, each into extra.log and its own file: TRAIN_ARGS
-# runs bench/bench_train.py with them (train.json), INFER_ARGS bench/bench_infer.py (infer.json),
+# runs bench/bench_train.py with them (train.json), TRAIN2_ARGS a second bench_train.py run, e.g.
+# with --cudnn-benchmark --channels-last on the same machine (train2.json), INFER_ARGS bench/bench_infer.py (infer.json),
 # LOSS_ARGS bench/loss_curve.py (its data and runs in build/loss-curve; loss_curve.json and .png
 # into $OUT), PROBE_ARGS bench/probe_memory.py on CUDA (probe.json); unset, the step is skipped.
 set -uo pipefail
@@ -119,6 +120,11 @@ fi
 if [ -n "${TRAIN_ARGS:-}" ]; then
   step train "$OUT/extra.log" "${TRAIN_TIMEOUT:-300}" "$PY" bench/bench_train.py --device cuda \
     --json "$OUT/train.json" $TRAIN_ARGS || true
+fi
+# shellcheck disable=SC2086
+if [ -n "${TRAIN2_ARGS:-}" ]; then
+  step train2 "$OUT/extra.log" "${TRAIN2_TIMEOUT:-300}" "$PY" bench/bench_train.py --device cuda \
+    --json "$OUT/train2.json" $TRAIN2_ARGS || true
 fi
 # shellcheck disable=SC2086
 if [ -n "${INFER_ARGS:-}" ]; then
