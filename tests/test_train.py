@@ -269,3 +269,18 @@ def test_channels_last_is_the_cpu_default_and_a_switch(data_dir, tmp_path):
     assert config.channels_last is None and layouts(config, "cpu") == {True}
     assert layouts(tiny_config(data_dir, tmp_path, channels_last=False), "cpu") == {False}
     assert not config.channels_last_on("cuda") and config.channels_last_on("cpu")
+
+
+def test_cudnn_benchmark_is_the_gpu_default_and_a_switch(data_dir, tmp_path):
+    from nassd.cli import build_parser
+    from nassd.train import config_from_args
+
+    config = tiny_config(data_dir, tmp_path)
+    assert config.cudnn_benchmark_on("cuda") and not config.cudnn_benchmark_on("cpu")
+    off = tiny_config(data_dir, tmp_path, cudnn_benchmark=False)
+    assert not off.cudnn_benchmark_on("cuda")
+    parser = build_parser()
+    for flag, expected in (([], None), (["--no-cudnn-benchmark"], False),
+                           (["--cudnn-benchmark"], True)):
+        args = parser.parse_args(["train", "--data-path", str(data_dir), *flag])
+        assert config_from_args(args).cudnn_benchmark is expected

@@ -110,6 +110,10 @@ class TrainConfig:
     # (bench/bench_cpu_train.py);
     # off on a GPU, where it has not been measured for training.
     channels_last: Optional[bool] = None
+    # torch.backends.cudnn.benchmark: cuDNN times its algorithms once per convolution shape and
+    # keeps the fastest. None: on for CUDA, where training crops have one shape (as DPSNet's
+    # training does); the chosen algorithms are not bitwise repeatable.
+    cudnn_benchmark: Optional[bool] = None
     accumulate: int = 1                   # micro-batches per optimizer step
     sync_bn: bool = False                 # SyncBatchNorm under DDP (CUDA only)
     init_from: Optional[str] = None       # stage-1 checkpoint that initialises stage 2
@@ -133,6 +137,11 @@ class TrainConfig:
         """Whether the Conv3d weights are laid out channels-last on ``device``."""
         on_cpu = getattr(device, "type", str(device)) == "cpu"
         return on_cpu if self.channels_last is None else bool(self.channels_last)
+
+    def cudnn_benchmark_on(self, device) -> bool:
+        """Whether cuDNN autotunes its convolutions on ``device``."""
+        on_gpu = getattr(device, "type", str(device)) == "cuda"
+        return on_gpu if self.cudnn_benchmark is None else bool(self.cudnn_benchmark)
 
     @property
     def lr(self) -> float:

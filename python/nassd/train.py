@@ -56,7 +56,7 @@ from .progress import TrainProgress
 # continuation is the same run.
 RESUMABLE_CHANGES = ("steps", "time_budget", "log_every", "ckpt_every", "keep_last", "val_every",
                      "val_samples", "device", "ops", "checkpoint_activations", "efficient",
-                     "channels_last", "out_dir",
+                     "channels_last", "cudnn_benchmark", "out_dir",
                      "skip_nonfinite")
 _TERMS = ("total", "depth", "depth_init", "normal", "consistency")
 # --skip-nonfinite gives up after this many skipped steps in a row: the model or the data is broken.
@@ -202,6 +202,8 @@ class _Trainer:
             num_workers=config.data.workers, pin_memory=self.device.type == "cuda")
         self.val_data = self._validation_data() if context.is_main else None
 
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = config.cudnn_benchmark_on(self.device)
         self.model = build_model(config, self.device).to(self.device)
         if config.model.stage == 2 and ckpt is None:
             if not config.init_from:
@@ -553,6 +555,9 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
                         help="store the 3D convolutions' weights channels-last, same values "
                              "(default: on the CPU)")
+    parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=None,
+                        help="let cuDNN time its convolution algorithms per shape and keep the "
+                             "fastest (default: on a GPU)")
     parser.add_argument("--device", help="auto (default), cpu, cuda, cuda:1, ...")
     parser.add_argument("--sync-bn", action="store_true", default=None,
                         help="SyncBatchNorm across DDP processes (CUDA)")
@@ -584,7 +589,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
         "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
         "checkpoint_activations": args.checkpoint_activations, "efficient": args.efficient,
-        "channels_last": args.channels_last, "device": args.device,
+        "channels_last": args.channels_last, "cudnn_benchmark": args.cudnn_benchmark,
+        "device": args.device,
         "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
         "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
         "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,
