@@ -46,19 +46,25 @@ exec > >(tee -a "$LOG") 2>&1
 nassd() { "$PY" -m nassd.cli "$@"; }
 elapsed() { echo $((SECONDS - START)); }
 
+# The data are written while the extension builds (both take about a minute on 16 cores).
+echo "== $(elapsed) s: data"
+nassd synth "$SCRATCH/data" --scenes "${STUDY_SCENES:-600}" --views 3 --height "${SIZE%x*}" \
+  --width "${SIZE#*x}" --seed 0 --textures photo --workers "$(nproc)" &
+SYNTH=$!
 if [ "${STUDY_BUILD:-1}" != 0 ]; then
   # bench/gpu.sh builds for sm_90 and checks that the module loads with CUDA; its own files stay
   # out of $OUT (they would crowd the return limit).
-  OUT=$PWD/build/study_build GPU_TESTS=0 GPU_BENCH=0 bash bench/gpu.sh || { echo "build failed"; exit 1; }
+  OUT=$PWD/build/study_build GPU_TESTS=0 GPU_BENCH=0 bash bench/gpu.sh || { echo "build failed"; kill "$SYNTH"; exit 1; }
 fi
-echo "== $(elapsed) s: data"
-nassd synth "$SCRATCH/data" --scenes "${STUDY_SCENES:-600}" --views 3 --height "${SIZE%x*}" \
-  --width "${SIZE#*x}" --seed 0 --textures photo --workers "$(nproc)" || exit 1
+wait "$SYNTH" || { echo "nassd synth failed"; exit 1; }
+echo "== $(elapsed) s: data written"
 
+# No activation checkpointing: 320x240 B=3 needs about 10 GiB without it, and recomputation
+# would cost about a fifth of every step.
 ARGS=(--dataset synthetic --data-path "$SCRATCH/data" --num-sources 2 --crop "$SIZE"
       --batch-size "${STUDY_BATCH:-3}" --planes "${STUDY_PLANES:-64}" --mindepth 0.5
       --workers "${STUDY_LOADERS:-6}" --seed "$SEED"
-      --set "data.scale_range=[1.0, 1.15]" --ckpt-every 250 --keep-last 1 --log-every 25
+      --set "data.scale_range=[1.0, 1.15]" --no-checkpoint-activations --ckpt-every 250 --keep-last 1 --log-every 25
       --val-every 250 --set val_samples=60 --device "${STUDY_DEVICE:-auto}"
       --out-dir "$WORK/run" --no-progress)
 [ -n "${STUDY_CONFIG:-}" ] && ARGS+=(--config "$STUDY_CONFIG")
