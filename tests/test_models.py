@@ -149,6 +149,41 @@ def test_checkpointing_gives_the_same_gradients_and_state():
         torch.testing.assert_close(s1[name], s0[name], msg=name)
 
 
+def test_checkpointed_features_keep_nothing_but_their_output_until_backward():
+    from torch.multiprocessing.reductions import StorageWeakRef
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_leaves
+
+    from nassd.models.features import SPPFeatureExtractor
+
+    class Made(TorchDispatchMode):  # weak references to every storage the forward makes
+        def __init__(self):
+            super().__init__()
+            self.storages = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            self.storages += [StorageWeakRef(t.untyped_storage()) for t in tree_leaves(out)
+                              if isinstance(t, torch.Tensor)]
+            return out
+
+    image = torch.rand(1, 3, 64, 64)
+    alive = {}
+    for checkpoint in (False, True):
+        torch.manual_seed(0)
+        features = SPPFeatureExtractor(8, 4, (1, 1, 1, 1), checkpoint=checkpoint).train()
+        made = Made()
+        with made:
+            out = features(image)
+        # Besides the output, the parameters and buffers (BatchNorm updates its own in place).
+        kept = {StorageWeakRef(t.untyped_storage()) for t in
+                [out, *features.parameters(), *features.buffers()]}
+        alive[checkpoint] = len({r for r in made.storages if not r.expired()} - kept)
+        out.sum().backward()  # the graph still backpropagates to every parameter
+        assert all(p.grad is not None for p in features.parameters())
+    assert alive[True] == 0 < alive[False], alive
+
+
 def test_bf16_autocast_runs_end_to_end():
     model = tiny_mvdnet(num_planes=8, ops="reference", checkpoint=True)
     ref, src, K, T = random_inputs(1, 1, 32, 32)

@@ -62,7 +62,8 @@ class SPPFeatureExtractor(nn.Module):
             least 2x2 cells: a single cell would carry no spatial context and breaks BatchNorm
             at batch size 1. (The authors' fixed windows need H/4 >= 32 and drop the rows and
             columns beyond the last whole window.)
-        checkpoint: recompute each stage in backward instead of storing its activations.
+        checkpoint: recompute each stage in backward instead of storing its activations, and
+            keep nothing of the extractor but its input until its backward.
     """
 
     def __init__(self, out_channels: int = 32, base: int = 32,
@@ -93,6 +94,13 @@ class SPPFeatureExtractor(nn.Module):
         return checkpointed(self.checkpoint, module, module, x)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
+        # Under checkpointing the whole extractor is one more segment around the per-stage ones:
+        # until its own backward it keeps only the image, not the stage boundaries (about 1 GB
+        # per image at 3840x2160 in bf16, alive through the 3D backward where the peak is), for
+        # one more forward of the 2D network.
+        return checkpointed(self.checkpoint, self, self._stages, image)
+
+    def _stages(self, image: torch.Tensor) -> torch.Tensor:
         x = self._run(self.firstconv, image)
         x = self._run(self.layer1, x)
         raw = self._run(self.layer2, x)
