@@ -118,7 +118,8 @@ Inputs prepare(const at::Tensor& depth, const at::Tensor& normal, const at::Tens
   in.depth = depth.contiguous();
   in.normal = normal.contiguous();
   in.K = K.to(opmath).contiguous();
-  if (mask.has_value()) in.mask = mask->ne(0).contiguous();
+  // Any dtype: nonzero is valid; a bool mask is read as it is (no conversion pass).
+  if (mask.has_value()) in.mask = (mask->scalar_type() == at::kBool ? *mask : mask->ne(0)).contiguous();
   in.B = depth.size(0);
   in.H = depth.size(2);
   in.W = depth.size(3);
