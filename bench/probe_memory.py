@@ -36,14 +36,12 @@ from collections import defaultdict
 from typing import Dict, List
 
 import torch
-from torch.multiprocessing.reductions import StorageWeakRef
-from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_leaves
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
                          parse_size)
 from nassd.losses import NASLoss  # noqa: E402
+from nassd.memory_plan import LiveStorages, no_value_checks  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
 
 PARTS = ("features", "aggregation", "context", "nnet")
@@ -84,53 +82,38 @@ class PartTracker:
             h.remove()
 
 
-class LiveTensors(TorchDispatchMode):
-    """Follows every storage an op allocates while active; live bytes and their peak.
-
-    A storage is live while anything (a Python tensor, autograd's saved variables, a view) still
-    references it: a weak reference to the storage itself tells, whatever holds it.
+class LiveTensors(LiveStorages):
+    """The live storages of the step (``nassd.memory_plan.LiveStorages``), each tagged with the
+    part that made it and the op, and the peak per phase (forward, then backward) with the
+    live bytes by part and the largest tensors at it.
     """
 
     def __init__(self, parts: PartTracker):
         super().__init__()
         self.parts, self.phase = parts, "forward"
-        self.live: Dict[int, tuple] = {}  # storage id -> (weak ref, bytes, part, what made it)
-        self.bytes = 0
-        self.peak = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
+        self.peaks = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
         self.at_peak: Dict[str, Dict[str, int]] = {}  # phase -> live bytes by allocating part
         self.largest_at_peak: Dict[str, List[tuple]] = {}  # phase -> [(bytes, part, what)]
 
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
-        for t in tree_leaves(out):
-            if isinstance(t, torch.Tensor):
-                storage = t.untyped_storage()
-                key = storage._cdata
-                if key not in self.live or self.live[key][0].expired():
-                    what = f"{func.__name__} {tuple(t.shape)} {str(t.dtype)[6:]}"
-                    self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.parts.now,
-                                      what)
-        self._update()
-        return out
+    def start_backward(self) -> None:
+        self.phase, self.peak = "backward", 0
 
-    def _update(self) -> None:
-        gone = [k for k, (ref, *_) in self.live.items() if ref.expired()]
-        for k in gone:
-            del self.live[k]
-        self.bytes = sum(n for _, n, *_ in self.live.values())
-        if self.bytes > self.peak[self.phase][0]:
-            self.peak[self.phase] = (self.bytes, self.parts.now)
-            self.at_peak[self.phase] = self._by_part()
-            self.largest_at_peak[self.phase] = sorted(
-                ((n, part, what) for _, n, part, what in self.live.values()), reverse=True)[:12]
+    def tag(self, func, tensor):
+        return self.parts.now, f"{func.__name__} {tuple(tensor.shape)} {str(tensor.dtype)[6:]}"
+
+    def on_peak(self) -> None:
+        self.peaks[self.phase] = (self.bytes, self.parts.now)
+        self.at_peak[self.phase] = self._by_part()
+        self.largest_at_peak[self.phase] = sorted(
+            ((n, part, what) for _, n, (part, what) in self.live.values()), reverse=True)[:12]
 
     def held_by_part(self) -> Dict[str, int]:
-        self._update()
+        self.update()
         return self._by_part()
 
     def _by_part(self) -> Dict[str, int]:
         held = defaultdict(int)
-        for _, n, part, _ in self.live.values():
+        for _, n, (part, _) in self.live.values():
             held[part] += n
         return held
 
@@ -148,7 +131,7 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
             stack.enter_context(FakeTensorMode(allow_non_fake_inputs=True))
             # Fake tensors have no values to check (finite pose, invertible K): the checks
             # are skipped as under torch.compile.
-            stack.enter_context(_no_value_checks())
+            stack.enter_context(no_value_checks())
         torch.manual_seed(0)
         model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
                        efficient=efficient, **(TINY if args.tiny else {}))
@@ -176,15 +159,17 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 terms = loss_fn(model(ref, src, K, T), depth, normal, K)
         held = live.held_by_part()
-        live.phase, parts.stack[0] = "backward", "backward"
+        live.start_backward()
+        parts.stack[0] = "backward"
         terms["total"].backward()
         parts.remove()
     row = dict(setting=setting, size=f"{width}x{height}", batch=batch, dtype=dtype_name,
                fake=fake, saved_mb={k: v / MB for k, v in saved.items()},
                held_mb={k: v / MB for k, v in held.items()},
-               peak_forward_mb=live.peak["forward"][0] / MB, peak_forward_at=live.peak["forward"][1],
-               peak_backward_mb=live.peak["backward"][0] / MB,
-               peak_backward_at=live.peak["backward"][1],
+               peak_forward_mb=live.peaks["forward"][0] / MB,
+               peak_forward_at=live.peaks["forward"][1],
+               peak_backward_mb=live.peaks["backward"][0] / MB,
+               peak_backward_at=live.peaks["backward"][1],
                at_peak_forward_mb={k: v / MB for k, v in live.at_peak["forward"].items()},
                at_peak_backward_mb={k: v / MB for k, v in live.at_peak["backward"].items()},
                largest_at_peak={phase: [(n / MB, part, what) for n, part, what in rows]
@@ -193,16 +178,6 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
     if device.type == "cuda":
         row["cuda_max_allocated_mb"] = (torch.cuda.max_memory_allocated(device) - base) / MB
     return row
-
-
-@contextlib.contextmanager
-def _no_value_checks():
-    flag = torch.compiler._is_compiling_flag
-    torch.compiler._is_compiling_flag = True
-    try:
-        yield
-    finally:
-        torch.compiler._is_compiling_flag = flag
 
 
 def format_row(row: Dict, largest: int = 0) -> str:

@@ -102,7 +102,8 @@ class TrainConfig:
     amp: str = "none"
     ops: str = "fused"
     # Memory: the efficient formulation of MVDNet (MVDNet(efficient=True)) and activation
-    # checkpointing; None: on when training on a GPU, where memory limits the resolution.
+    # checkpointing; None: on when training on a GPU, where memory limits the resolution --
+    # for checkpointing, unless the step fits the card without it (nassd.memory_plan).
     efficient: Optional[bool] = None
     checkpoint_activations: Optional[bool] = None
     # Conv3d weights stored channels-last (NDHWC), so the 3D activations follow; same values.

@@ -48,6 +48,7 @@ from .evaluate import evaluate_model, to_device
 from .logging_utils import TrainLogger
 from .losses import NASLoss, depth_mask
 from .models import NASModel
+from .memory_plan import plan_checkpointing
 from .models.inference import to_channels_last_3d
 from .precision import autocast, grad_scaler
 from .progress import TrainProgress
@@ -85,11 +86,13 @@ class TrainResult:
     signal: Optional[int] = None                # the signal that stopped the run
 
 
-def build_model(config: TrainConfig, device="cpu") -> NASModel:
+def build_model(config: TrainConfig, device="cpu", checkpoint: Optional[bool] = None) -> NASModel:
     """The untrained model of a configuration for ``device`` (its memory settings follow the
-    device: :meth:`TrainConfig.memory`); its initial weights follow from ``config.seed``."""
+    device: :meth:`TrainConfig.memory`, or ``checkpoint`` where given); its initial weights
+    follow from ``config.seed``."""
     torch.manual_seed(config.seed)
-    checkpoint, efficient = config.memory(device)
+    default_checkpoint, efficient = config.memory(device)
+    checkpoint = default_checkpoint if checkpoint is None else checkpoint
     model = NASModel.build(**config.model.build_kwargs(), ops=config.ops, checkpoint=checkpoint,
                            efficient=efficient)
     if config.channels_last_on(device):
@@ -204,7 +207,7 @@ class _Trainer:
 
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = config.cudnn_benchmark_on(self.device)
-        self.model = build_model(config, self.device).to(self.device)
+        self.model = build_model(config, self.device, self._checkpointing()).to(self.device)
         if config.model.stage == 2 and ckpt is None:
             if not config.init_from:
                 raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
@@ -233,6 +236,19 @@ class _Trainer:
                                ops=config.ops)
         if ckpt is not None:
             self._restore(ckpt)
+
+    def _checkpointing(self) -> Optional[bool]:
+        """Unset on a GPU: off when the step fits the card without it (nassd.memory_plan), the
+        same on every rank; otherwise the configuration's choice (None)."""
+        config = self.config
+        if config.checkpoint_activations is not None or self.device.type != "cuda":
+            return None
+        plan = plan_checkpointing(config, self.device, config.memory(self.device)[1])
+        checkpoint = self.context.any(plan.checkpoint)
+        if self.context.is_main:
+            print(f"activation checkpointing {plan.reason}"
+                  + (" (on: another rank has less)" if checkpoint and not plan.checkpoint else ""))
+        return checkpoint
 
     def _validation_data(self):
         if not self.config.val_every:
@@ -548,7 +564,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                         help="nassd_ext kernels (default) or the pure-torch references")
     parser.add_argument("--checkpoint-activations", action=argparse.BooleanOptionalAction,
                         default=None, help="recompute activations in backward to save memory "
-                                           "(default: on a GPU)")
+                                           "(default: on a GPU where a step would not fit "
+                                           "without it)")
     parser.add_argument("--efficient", action=argparse.BooleanOptionalAction, default=None,
                         help="MVDNet's memory-efficient formulation of the same function "
                              "(default: on a GPU)")

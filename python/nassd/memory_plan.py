@@ -1,0 +1,144 @@
+"""Whether a training step fits the GPU without activation checkpointing.
+
+With ``checkpoint_activations`` unset, training on a GPU traces one step of the configured model
+(forward, the NAS losses, backward) at the configured crop, batch and views on fake tensors on
+the CPU (shapes and dtypes, no data: seconds at any resolution) and keeps checkpointing off when
+that step's peak of live tensors fits the device's free memory with a margin. Recomputation
+costs about a fifth of a step, and at the paper's 320x240 crops the step needs a tenth of a
+card; at large resolutions memory is what limits training, and checkpointing is on.
+
+    peak needed = 1.3 x traced peak + 16 bytes per parameter + 2 GiB
+                  (allocator rounding and cuDNN workspaces; weight, gradient and two Adam moments)
+
+The margin is from measured steps: on an H200 the allocator's peak was 6% above the trace for
+the reference ops and 30% above it for the efficient formulation (its 3D convolutions' cuDNN
+workspaces).
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Dict, Optional
+
+import torch
+from torch.multiprocessing.reductions import StorageWeakRef
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
+
+GiB = 2.0 ** 30
+MARGIN, PER_PARAMETER, RESERVE = 1.3, 16, 2 * GiB
+
+
+class LiveStorages(TorchDispatchMode):
+    """Bytes of the storages the ops make while active that are still alive, and their peak.
+
+    A storage is alive while anything (a tensor, autograd's saved variables, a view) references
+    it: a weak reference to the storage itself tells, whatever holds it. ``tag`` labels a new
+    storage (None here); ``on_peak`` runs whenever the live bytes reach a new peak.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.live: Dict[int, tuple] = {}   # storage id -> (weak reference, bytes, tag)
+        self.bytes = self.peak = 0
+
+    def tag(self, func, tensor: torch.Tensor):
+        return None
+
+    def on_peak(self) -> None:
+        pass
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_leaves(out):
+            if isinstance(t, torch.Tensor):
+                storage = t.untyped_storage()
+                key = storage._cdata
+                if key not in self.live or self.live[key][0].expired():
+                    self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.tag(func, t))
+                    self.bytes += storage.nbytes()
+        # self.bytes counts storages that may have died since the last scan: an upper bound of
+        # the live bytes, so only when it passes the peak can there be a new one (a scan per op
+        # would make the trace quadratic in the number of live storages).
+        if self.bytes > self.peak:
+            self.update()
+        return out
+
+    def update(self) -> None:
+        """Drops the dead storages and counts the live bytes exactly."""
+        for key in [k for k, (ref, *_) in self.live.items() if ref.expired()]:
+            del self.live[key]
+        self.bytes = sum(n for _, n, _ in self.live.values())
+        if self.bytes > self.peak:
+            self.peak = self.bytes
+            self.on_peak()
+
+
+@contextlib.contextmanager
+def no_value_checks():
+    """Fake tensors have no values to check (finite pose, invertible K): the checks of
+    ``nassd_ext`` are skipped, as under torch.compile."""
+    flag = torch.compiler._is_compiling_flag
+    torch.compiler._is_compiling_flag = True
+    try:
+        yield
+    finally:
+        torch.compiler._is_compiling_flag = flag
+
+
+def traced_step_peak(config, checkpoint: bool, efficient: bool) -> int:
+    """Peak bytes of live tensors in one training step of ``config`` (model, crop, batch,
+    source views, amp), traced on fake tensors; parameters and inputs are not counted."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from .losses import NASLoss
+    from .models import NASModel
+    from .precision import autocast
+
+    height, width = config.data.crop
+    B, V = config.data.batch_size, config.data.num_sources
+    with FakeTensorMode(allow_non_fake_inputs=True), no_value_checks():
+        model = NASModel.build(**config.model.build_kwargs(), ops=config.ops,
+                               checkpoint=checkpoint, efficient=efficient).train()
+        trainable = {id(p) for p in model.trainable_parameters()}
+        for p in model.parameters():
+            p.requires_grad_(id(p) in trainable)
+        loss_fn = NASLoss(config.model.mindepth, config.model.num_planes, config.loss.lambda_z,
+                          config.loss.lambda_n, config.loss.lambda_c, ops=config.ops)
+        ref, src = torch.rand(B, 3, height, width), torch.rand(B, V, 3, height, width)
+        K, T = torch.rand(B, 3, 3), torch.rand(B, V, 4, 4)
+        depth, normal = torch.rand(B, 1, height, width), torch.rand(B, 3, height, width)
+        live = LiveStorages()
+        with live:
+            with autocast(torch.device("cpu"), config.amp):
+                output = model(ref, src, K, T)
+            terms = loss_fn(output, depth, normal if config.model.with_nnet else None, K)
+            terms["total"].backward()
+    return live.peak
+
+
+@dataclass
+class Plan:
+    checkpoint: bool
+    reason: str
+
+
+def plan_checkpointing(config, device: torch.device, efficient: bool,
+                       free_bytes: Optional[int] = None) -> Plan:
+    """Checkpointing on unless the traced step without it fits ``device``'s free memory
+    (``free_bytes``, default ``torch.cuda.mem_get_info``) with the module's margin."""
+    try:
+        peak = traced_step_peak(config, checkpoint=False, efficient=efficient)
+    except Exception as error:  # noqa: BLE001 - any failure to trace keeps the safe choice
+        return Plan(True, f"on: the step could not be traced without it ({error})")
+    if free_bytes is None:
+        free_bytes = torch.cuda.mem_get_info(device)[0]
+    from .models import NASModel
+
+    with torch.device("meta"):
+        parameters = sum(p.numel() for p in NASModel.build(**config.model.build_kwargs())
+                         .parameters())
+    needed = MARGIN * peak + PER_PARAMETER * parameters + RESERVE
+    fits = needed <= free_bytes
+    return Plan(not fits, f"{'off' if fits else 'on'}: a step without it needs about "
+                          f"{needed / GiB:.1f} GiB, {free_bytes / GiB:.1f} GiB are free")

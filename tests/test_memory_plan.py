@@ -1,0 +1,51 @@
+"""nassd.memory_plan: the traced peak of live tensors, and the checkpointing choice from it."""
+import torch
+
+from cli_helpers import tiny_config
+from nassd.memory_plan import (MARGIN, PER_PARAMETER, RESERVE, LiveStorages, plan_checkpointing,
+                               traced_step_peak)
+from nassd.models import NASModel
+
+
+def test_live_storages_peak_counts_only_what_is_alive_together():
+    live = LiveStorages()
+    with live:
+        a = torch.empty(1000)            # 4000 bytes
+        b = torch.empty(2000)            # + 8000 -> 12000, the peak
+        del a
+        c = torch.empty(500)             # 8000 + 2000: below the peak
+        view = b[:10]                    # a view makes no storage
+        del b                            # the view keeps b's storage alive
+        d = torch.empty(1)               # 8000 + 2000 + 4
+    live.update()
+    assert live.peak == 12000
+    assert live.bytes == 8000 + 2000 + 4
+    del view, c, d
+    live.update()
+    assert live.bytes == 0
+
+
+def test_traced_peak_grows_with_the_crop_and_shrinks_under_checkpointing(tmp_path):
+    small = tiny_config(tmp_path, tmp_path, **{"data.crop": [32, 32]})
+    large = tiny_config(tmp_path, tmp_path, **{"data.crop": [64, 64]})
+    plain = traced_step_peak(small, checkpoint=False, efficient=False)
+    assert traced_step_peak(large, checkpoint=False, efficient=False) > 3 * plain
+    assert traced_step_peak(small, checkpoint=True, efficient=False) < plain
+
+
+def test_plan_keeps_checkpointing_off_only_where_the_step_fits(tmp_path):
+    config = tiny_config(tmp_path, tmp_path)
+    peak = traced_step_peak(config, checkpoint=False, efficient=True)
+    parameters = sum(p.numel() for p in NASModel.build(**config.model.build_kwargs()).parameters())
+    needed = MARGIN * peak + PER_PARAMETER * parameters + RESERVE
+    device = torch.device("cuda")   # only named: free_bytes is given, nothing runs there
+    fits = plan_checkpointing(config, device, True, free_bytes=int(needed) + 1)
+    assert not fits.checkpoint and fits.reason.startswith("off")
+    short = plan_checkpointing(config, device, True, free_bytes=int(needed) - 2**20)
+    assert short.checkpoint and short.reason.startswith("on")
+
+
+def test_plan_keeps_checkpointing_on_when_the_step_cannot_be_traced(tmp_path):
+    config = tiny_config(tmp_path, tmp_path, **{"data.crop": [30, 30]})  # not a multiple of 4
+    plan = plan_checkpointing(config, torch.device("cuda"), True, free_bytes=2**40)
+    assert plan.checkpoint and "could not be traced" in plan.reason
