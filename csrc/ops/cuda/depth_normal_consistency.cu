@@ -317,7 +317,8 @@ Prepared prepare(const at::Tensor& depth, const at::Tensor& normal, const at::Te
   p.depth = depth.contiguous();
   p.normal = normal.contiguous();
   p.K = K.to(acc_type).contiguous();
-  if (mask.has_value()) p.mask = mask->ne(0).contiguous();  // any dtype: nonzero is valid
+  // Any dtype: nonzero is valid; a bool mask is read as it is (no conversion kernel per call).
+  if (mask.has_value()) p.mask = (mask->scalar_type() == at::kBool ? *mask : mask->ne(0)).contiguous();
   p.shape = Shape{depth.size(0), depth.size(2), depth.size(3)};
   return p;
 }
