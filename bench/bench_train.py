@@ -6,7 +6,9 @@ random images with a small camera motion. Settings:
 - ``authors``: ``ops="reference"`` without checkpointing (the original code's way);
 - ``efficient``: fused ops + activation checkpointing + the efficient formulation
   (``MVDNet(efficient=True)``: split first convolutions, nested recompute segments);
-- ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16).
+- ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16);
+- ``fused``: fused ops + the efficient formulation without checkpointing, what ``nassd train``
+  runs on a GPU where the step fits without it (``nassd.memory_plan``).
 Switches plain PyTorch has (``--cudnn-benchmark``, ``--channels-last``) apply to every row of a
 run alike.
 
@@ -57,6 +59,7 @@ SETTINGS = {  # name: (ops, checkpoint, efficient formulation)
     "authors": ("reference", False, False),
     "efficient": ("fused", True, True),
     "torch_best": ("reference", True, False),
+    "fused": ("fused", False, True),
 }
 DEFAULT_COMBOS = ("authors:fp32", "efficient:fp32", "efficient:bf16", "torch_best:bf16")
 EXTRA_COMBOS = {(640, 480, 1): ("torch_best:fp32",)}  # added where the sizes are the defaults
