@@ -103,7 +103,7 @@ def test_train_says_how_many_samples_carry_normals(tmp_path, capsys, monkeypatch
     (tmp_path / "dataset" / "new_normals" / "scene_a" / "0002_normal.npy").unlink()
     config = write_tiny_config(tmp_path / "config.yaml", train, tmp_path / "run")
 
-    def stop(config, device="cpu"):
+    def stop(config, device="cpu", checkpoint=None):
         raise _Built
 
     monkeypatch.setattr("nassd.train.build_model", stop)     # no training step needed
