@@ -70,7 +70,14 @@ def test_a_corrupted_depth_map_is_dropped(scene):
     cloud = fuse_depth_maps(depths, views["K"], views["poses"], views["images"],
                             others(VIEWS), min_views=2)
     assert cloud.kept[2].mean() < 0.01
-    assert min(cloud.kept[v].mean() for v in (0, 1, 3)) > 0.1
+    # The other views keep what they keep when fused without view 2 (how much that is depends
+    # on the random cameras' overlap): the wrong map takes nothing from them.
+    good = [0, 1, 3]
+    alone = fuse_depth_maps(depths[good], views["K"][good], views["poses"][good],
+                            views["images"][good], others(len(good)), min_views=2)
+    for v, kept_alone in zip(good, alone.kept):
+        assert kept_alone.mean() > 0.02
+        assert cloud.kept[v].mean() >= 0.95 * kept_alone.mean(), v
     errors = surface_error(scene, cloud, views["poses"])
     assert np.percentile(errors, 99) < 0.005 and errors.max() < 0.01
 
