@@ -33,6 +33,13 @@ def test_traced_peak_grows_with_the_crop_and_shrinks_under_checkpointing(tmp_pat
     assert traced_step_peak(small, checkpoint=True, efficient=False) < plain
 
 
+def test_traced_size_is_the_crop_unless_given(tmp_path):
+    cropped = tiny_config(tmp_path, tmp_path, **{"data.crop": [32, 32]})
+    uncropped = tiny_config(tmp_path, tmp_path, **{"data.crop": None})
+    assert (traced_step_peak(uncropped, False, True, size=(32, 32))
+            == traced_step_peak(cropped, False, True))
+
+
 def test_plan_keeps_checkpointing_off_only_where_the_step_fits(tmp_path):
     config = tiny_config(tmp_path, tmp_path)
     peak = traced_step_peak(config, checkpoint=False, efficient=True)
@@ -49,3 +56,33 @@ def test_plan_keeps_checkpointing_on_when_the_step_cannot_be_traced(tmp_path):
     config = tiny_config(tmp_path, tmp_path, **{"data.crop": [30, 30]})  # not a multiple of 4
     plan = plan_checkpointing(config, torch.device("cuda"), True, free_bytes=2**40)
     assert plan.checkpoint and "could not be traced" in plan.reason
+
+
+def test_trainer_plans_on_cuda_only_and_traces_the_samples_own_size(tmp_path, monkeypatch,
+                                                                    capsys):
+    from types import SimpleNamespace
+
+    from nassd import train as train_module
+    from nassd.distributed import DistContext
+    from nassd.memory_plan import Plan
+
+    asked = []
+
+    def plan(config, device, efficient, size=None):
+        asked.append(size)
+        return Plan(False, "off: stand-in")
+
+    monkeypatch.setattr(train_module, "plan_checkpointing", plan)
+    image = {"ref_image": torch.zeros(3, 50, 70)}
+    trainer = SimpleNamespace(device=torch.device("cuda"), context=DistContext(), base=[image],
+                              config=tiny_config(tmp_path, tmp_path, **{"data.crop": None}))
+    assert train_module._Trainer._checkpointing(trainer) is False
+    assert asked == [(48, 68)] and "activation checkpointing off: stand-in" in capsys.readouterr().out
+    trainer.config = tiny_config(tmp_path, tmp_path, **{"data.crop": [32, 40]})
+    train_module._Trainer._checkpointing(trainer)
+    assert asked[-1] == (32, 40)
+    # Set in the configuration, or off the GPU: no plan, the configuration decides.
+    trainer.config = tiny_config(tmp_path, tmp_path, checkpoint_activations=True)
+    assert train_module._Trainer._checkpointing(trainer) is None
+    trainer.device, trainer.config = torch.device("cpu"), tiny_config(tmp_path, tmp_path)
+    assert train_module._Trainer._checkpointing(trainer) is None and len(asked) == 2

@@ -86,16 +86,18 @@ def no_value_checks():
         torch.compiler._is_compiling_flag = flag
 
 
-def traced_step_peak(config, checkpoint: bool, efficient: bool) -> int:
-    """Peak bytes of live tensors in one training step of ``config`` (model, crop, batch,
-    source views, amp), traced on fake tensors; parameters and inputs are not counted."""
+def traced_step_peak(config, checkpoint: bool, efficient: bool,
+                     size: Optional[tuple] = None) -> int:
+    """Peak bytes of live tensors in one training step of ``config`` (model, batch, source
+    views, amp) on images of ``size`` (h, w; default the crop), traced on fake tensors;
+    parameters and inputs are not counted."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
     from .losses import NASLoss
     from .models import NASModel
     from .precision import autocast
 
-    height, width = config.data.crop
+    height, width = size if size is not None else config.data.crop
     B, V = config.data.batch_size, config.data.num_sources
     with FakeTensorMode(allow_non_fake_inputs=True), no_value_checks():
         model = NASModel.build(**config.model.build_kwargs(), ops=config.ops,
@@ -124,11 +126,12 @@ class Plan:
 
 
 def plan_checkpointing(config, device: torch.device, efficient: bool,
-                       free_bytes: Optional[int] = None) -> Plan:
-    """Checkpointing on unless the traced step without it fits ``device``'s free memory
-    (``free_bytes``, default ``torch.cuda.mem_get_info``) with the module's margin."""
+                       free_bytes: Optional[int] = None, size: Optional[tuple] = None) -> Plan:
+    """Checkpointing on unless the traced step without it, on images of ``size`` (default the
+    crop), fits ``device``'s free memory (``free_bytes``, default ``torch.cuda.mem_get_info``)
+    with the module's margin."""
     try:
-        peak = traced_step_peak(config, checkpoint=False, efficient=efficient)
+        peak = traced_step_peak(config, checkpoint=False, efficient=efficient, size=size)
     except Exception as error:  # noqa: BLE001 - any failure to trace keeps the safe choice
         return Plan(True, f"on: the step could not be traced without it ({error})")
     if free_bytes is None:

@@ -42,7 +42,8 @@ from .checkpoint import (CheckpointManager, capture_rng_state, latest_checkpoint
                          restore_rng_state)
 from .config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides, config_from_dict,
                      load_config, parse_set_option, parse_size, save_config)
-from .datasets import AugmentedDataset, ResizedDataset, SampleStream, build_dataset
+from .datasets import (AugmentedDataset, ResizedDataset, SampleStream, build_dataset,
+                       network_size)
 from .distributed import DistContext, init_distributed, shutdown_distributed
 from .evaluate import evaluate_model, to_device
 from .logging_utils import TrainLogger
@@ -243,7 +244,11 @@ class _Trainer:
         config = self.config
         if config.checkpoint_activations is not None or self.device.type != "cuda":
             return None
-        plan = plan_checkpointing(config, self.device, config.memory(self.device)[1])
+        # Without a crop the samples keep their own size (rounded to multiples of 4): the first
+        # one stands for all.
+        size = (tuple(config.data.crop) if config.data.crop
+                else network_size(*self.base[0]["ref_image"].shape[-2:]))
+        plan = plan_checkpointing(config, self.device, config.memory(self.device)[1], size=size)
         checkpoint = self.context.any(plan.checkpoint)
         if self.context.is_main:
             print(f"activation checkpointing {plan.reason}"
