@@ -112,6 +112,11 @@ endif()
 set_target_properties(_C PROPERTIES CXX_STANDARD ${_nassd_torch_std} CUDA_STANDARD ${_nassd_torch_std}
                                     CUDA_STANDARD_REQUIRED ON)
 target_link_libraries(_C PRIVATE ${TORCH_LIBRARIES})
+# The CPU kernels' branch-free loops (a select on a float comparison) vectorise only when the
+# compiler may assume that comparisons do not trap; the extension never unmasks FP exceptions.
+if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+  target_compile_options(_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-fno-trapping-math>)
+endif()
 find_package(OpenMP)
 if(OpenMP_CXX_FOUND)
   target_link_libraries(_C PRIVATE OpenMP::OpenMP_CXX)

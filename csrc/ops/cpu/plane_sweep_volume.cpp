@@ -14,9 +14,11 @@
 
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #include "ops/plane_sweep_volume.h"
+#include "ops/cpu/isa_clones.h"
 
 namespace nassd {
 namespace {
@@ -31,75 +33,93 @@ struct BilinearTaps {
   T weight[4];
 };
 
-// The two taps along one axis of an image of n >= 2 pixels for a coordinate c in (-1, n):
-// the first tap i0 in [0, n-2] and the weights of i0 and i0+1 (zero-padding semantics).
-template <typename T>
-inline int64_t axis_taps(T c, int64_t n, T& w0, T& w1) {
-  const T f = std::floor(c);
-  int64_t i0 = static_cast<int64_t>(f);
-  const T a = c - f;
-  w0 = T(1) - a;
-  w1 = a;
-  if (i0 < 0) {  // c in (-1, 0): only pixel 0, with weight a
-    i0 = 0;
-    w0 = a;
-    w1 = T(0);
-  } else if (i0 > n - 2) {  // c in [n-1, n): only pixel n-1, with weight 1-a
-    i0 = n - 2;
-    w1 = w0;
-    w0 = T(0);
-  }
-  return i0;
-}
-
-// Taps of the reference pixel (u,v) at inverse depth w. `P` is the (12,) projection [M | m].
-template <typename T>
-inline void project_taps(const T* P, T u, T v, T w, int64_t Hs, int64_t Ws, BilinearTaps<T>& t) {
-  t.base = 0;
-  t.weight[0] = t.weight[1] = t.weight[2] = t.weight[3] = T(0);
-  const T q2 = P[6] * u + P[7] * v + P[8] + w * P[11];
-  // q = w K_src X_src, so q2 = w z_src. Only depths in (0, inf] are points in front of the
-  // reference camera: a negative depth (w < 0, or w = -0 for -inf), -0 (w = -inf) or NaN samples
-  // nothing. For the others, q2 <= 0 is a point at or behind the source camera (and NaN, from
-  // 0 * inf, is depth 0): no sample either.
-  if (!(w >= T(0)) || std::signbit(w) || !(q2 > T(0))) return;
-  const T x = (P[0] * u + P[1] * v + P[2] + w * P[9]) / q2;
-  const T y = (P[3] * u + P[4] * v + P[5] + w * P[10]) / q2;
-  // Bounds in floating point before any conversion to int: huge, inf and NaN coordinates fail
-  // here. Outside (-1, Ws) x (-1, Hs) all four taps are in the zero padding.
-  if (!(x > T(-1) && x < T(Ws) && y > T(-1) && y < T(Hs))) return;
-  T wx0, wx1, wy0, wy1;
-  const int64_t x0 = axis_taps(x, Ws, wx0, wx1);
-  const int64_t y0 = axis_taps(y, Hs, wy0, wy1);
-  t.base = y0 * Ws + x0;
-  t.weight[0] = wy0 * wx0;
-  t.weight[1] = wy0 * wx1;
-  t.weight[2] = wy1 * wx0;
-  t.weight[3] = wy1 * wx1;
-}
-
-// Inverse depths of the reference pixels for hypothesis d: planes (B,D) or per-pixel (B,D,H,W);
-// 1/inf = 0 is the plane at infinity.
+// Inverse depths w of the reference pixels for hypothesis d, from planes (B,D) or per-pixel
+// (B,D,H,W) (sampling_inverse_depths): 1/inf = 0 is the plane at infinity, and NaN marks a
+// hypothesis that samples nothing.
 template <typename T>
 struct InverseDepths {
-  const T* depths;
+  const T* w;
   int64_t D, HW;
   bool per_pixel;
+};
 
-  inline T at(int64_t b, int64_t d, int64_t p) const {
-    return T(1) / (per_pixel ? depths[(b * D + d) * HW + p] : depths[b * D + d]);
+// The taps of a span of reference pixels, as arrays so that computing them vectorises.
+template <typename T>
+struct SpanTaps {
+  std::vector<int32_t> base;
+  std::vector<T> w0, w1, w2, w3;
+
+  explicit SpanTaps(int64_t n = 0) { resize(n); }
+  void resize(int64_t n) {
+    base.resize(n);
+    w0.resize(n);
+    w1.resize(n);
+    w2.resize(n);
+    w3.resize(n);
+  }
+  BilinearTaps<T> operator[](int64_t i) const {
+    return BilinearTaps<T>{base[i], {w0[i], w1[i], w2[i], w3[i]}};
   }
 };
 
-// Taps of the reference pixels [p0, p0 + n) (flat, row-major in a row of W) of plane d, batch b.
-// The kernels work on such spans of a plane, so that every channel's rows of the volume and of
-// its gradient are read and written in long contiguous runs.
+// The two taps along one axis of an image of n >= 2 pixels for a coordinate c in (-1, n),
+// without branches: the first tap i0 in [0, n-2] and the weights of i0 and i0+1 (zero padding:
+// c in (-1, 0) reads only pixel 0, with weight c + 1; c in [n-1, n) only pixel n-1, with 1 - a).
 template <typename T>
-inline void span_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t d, int64_t p0,
-                      int64_t n, int64_t W, int64_t Hs, int64_t Ws, BilinearTaps<T>* taps) {
-  for (int64_t i = 0; i < n; ++i) {
-    const int64_t p = p0 + i, v = p / W;
-    project_taps(P, static_cast<T>(p - v * W), static_cast<T>(v), inv.at(b, d, p), Hs, Ws, taps[i]);
+inline int32_t axis_taps(T c, int32_t n, T& w0, T& w1) {
+  // floor(c) as a truncation of c + 1 > 0 (a conversion the vectoriser handles, unlike a call).
+  const int32_t i = static_cast<int32_t>(c + T(1)) - 1;
+  const T a = c - static_cast<T>(i);
+  const bool low = i < 0, high = i > n - 2;
+  w0 = low ? a : high ? T(0) : T(1) - a;
+  w1 = low ? T(0) : high ? T(1) - a : a;
+  return low ? 0 : high ? n - 2 : i;
+}
+
+// Taps of the n pixels (u0 + j, v) of one row, at inverse depths w[j] (w_stride 1) or w[0] for
+// all (w_stride 0). `P` is the (12,) projection [M | m]: q = M (u,v,1) + w m, x = q0/q2,
+// y = q1/q2. q = w K_src X_src, so q2 = w z_src: q2 <= 0 is a point at or behind the source
+// camera (NaN, from 0 * inf, is depth 0) and samples nothing; nor does a NaN w or a sample
+// outside (-1, Ws) x (-1, Hs), where all four taps are in the zero padding. The tests are made
+// in floating point before any conversion to int, so huge, inf and NaN coordinates fail them.
+template <typename T>
+NASSD_ISA_CLONES void project_row(const T* P, int64_t u0, T v, const T* w, int64_t w_stride,
+                                  int64_t n, int32_t Hs, int32_t Ws, int32_t* __restrict base,
+                                  T* __restrict w0, T* __restrict w1, T* __restrict w2,
+                                  T* __restrict w3) {
+  const T r0 = P[1] * v + P[2], r1 = P[4] * v + P[5], r2 = P[7] * v + P[8];
+  for (int64_t j = 0; j < n; ++j) {
+    const T u = static_cast<T>(u0 + j), wj = w[j * w_stride];
+    const T q2 = P[6] * u + r2 + wj * P[11];
+    const T x = (P[0] * u + r0 + wj * P[9]) / q2;
+    const T y = (P[3] * u + r1 + wj * P[10]) / q2;
+    const bool ok = (q2 > T(0)) & (x > T(-1)) & (x < T(Ws)) & (y > T(-1)) & (y < T(Hs));
+    T wx0, wx1, wy0, wy1;
+    const int32_t x0 = axis_taps(ok ? x : T(0), Ws, wx0, wx1);
+    const int32_t y0 = axis_taps(ok ? y : T(0), Hs, wy0, wy1);
+    const T keep = ok ? T(1) : T(0);
+    base[j] = ok ? y0 * Ws + x0 : 0;
+    w0[j] = keep * wy0 * wx0;
+    w1[j] = keep * wy0 * wx1;
+    w2[j] = keep * wy1 * wx0;
+    w3[j] = keep * wy1 * wx1;
+  }
+}
+
+// Taps of the reference pixels [p0, p0 + n) (flat, row-major in a row of W) of plane d, batch b,
+// row by row. The kernels work on such spans of a plane, so that every channel's rows of the
+// volume and of its gradient are read and written in long contiguous runs.
+template <typename T>
+void span_taps(const T* P, const InverseDepths<T>& inv, int64_t b, int64_t d, int64_t p0,
+               int64_t n, int64_t W, int64_t Hs, int64_t Ws, SpanTaps<T>& taps) {
+  int64_t v = p0 / W, u = p0 - v * W;
+  for (int64_t i = 0; i < n; u = 0, ++v) {
+    const int64_t run = std::min(n - i, W - u);
+    const T* w = inv.per_pixel ? inv.w + (b * inv.D + d) * inv.HW + p0 + i : inv.w + b * inv.D + d;
+    project_row(P, u, static_cast<T>(v), w, inv.per_pixel ? 1 : 0, run, static_cast<int32_t>(Hs),
+                static_cast<int32_t>(Ws), taps.base.data() + i, taps.w0.data() + i,
+                taps.w1.data() + i, taps.w2.data() + i, taps.w3.data() + i);
+    i += run;
   }
 }
 
@@ -144,6 +164,42 @@ inline void scatter_channels(T* image, int64_t Ws, int64_t n, const BilinearTaps
   axpy(p0 + (Ws + 1) * n, grad, t.weight[3], n);
 }
 
+// The warped span of every channel, (n,C) in `tile`, from the taps of its n pixels.
+template <typename T>
+NASSD_ISA_CLONES void sample_tile(const T* __restrict image, int64_t C, int64_t Ws,
+                                  const SpanTaps<T>& taps, int64_t n, T* __restrict tile) {
+  for (int64_t i = 0; i < n; ++i) {
+    T* t = tile + i * C;
+    const BilinearTaps<T> tap = taps[i];
+    if (no_sample(tap)) {
+      std::fill(t, t + C, T(0));
+    } else {
+      sample_channels(image, C, Ws, C, tap, t);
+    }
+  }
+}
+
+// The (n,C) tile transposed into C output rows of n values, `plane_stride` apart. By blocks of
+// 16 pixels: a block's rows of the tile stay in registers/L1 while every channel's 16 values are
+// written, so the stores are contiguous and the tile is read once.
+template <typename T, typename scalar_t>
+NASSD_ISA_CLONES void store_tile(const T* __restrict tile, int64_t n, int64_t C,
+                                 scalar_t* __restrict out, int64_t plane_stride) {
+  constexpr int64_t kBlock = 16;
+  int64_t i0 = 0;
+  for (; i0 + kBlock <= n; i0 += kBlock) {
+    const T* t = tile + i0 * C;
+    for (int64_t c = 0; c < C; ++c) {
+      scalar_t* o = out + c * plane_stride + i0;
+      for (int64_t i = 0; i < kBlock; ++i) o[i] = static_cast<scalar_t>(t[i * C + c]);
+    }
+  }
+  for (int64_t c = 0; c < C; ++c) {
+    scalar_t* o = out + c * plane_stride;
+    for (int64_t i = i0; i < n; ++i) o[i] = static_cast<scalar_t>(tile[i * C + c]);
+  }
+}
+
 at::ScalarType opmath_dtype(at::ScalarType t) {
   return t == at::kDouble ? at::kDouble : at::kFloat;
 }
@@ -156,6 +212,9 @@ int64_t output_channels(int64_t mode, int64_t C, int64_t groups) {
 // and right, which samples the same values (zero padding); its gradient is cropped back.
 at::Tensor sampling_source(const at::Tensor& src) {
   const int64_t Hs = src.size(2), Ws = src.size(3);
+  // The taps index a source image with 32 bits (SpanTaps::base).
+  TORCH_CHECK(Hs * Ws < std::numeric_limits<int32_t>::max(),
+              "plane_sweep_volume: src must have fewer than 2^31 pixels per image, got ", Hs, "x", Ws);
   if (Hs >= 2 && Ws >= 2) return src.contiguous();
   auto padded = at::zeros({src.size(0), src.size(1), std::max<int64_t>(Hs, 2),
                            std::max<int64_t>(Ws, 2)}, src.options());
@@ -169,18 +228,18 @@ at::Tensor sampling_source(const at::Tensor& src) {
 template <typename scalar_t>
 void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
                                 const at::Tensor& src_cl, const at::Tensor& proj,
-                                const at::Tensor& depths, int64_t mode, int64_t groups,
+                                const at::Tensor& inv_depths, int64_t mode, int64_t groups,
                                 at::Tensor& out) {
   using opmath_t = at::opmath_type<scalar_t>;
   const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
-  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = depths.size(1);
+  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = inv_depths.size(1);
   const int64_t Cout = out.size(1), Cg = C / groups;
   const int64_t HW = H * W, HsWs = Hs * Ws;
   const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
   const opmath_t* ref_cl_p = mode == kCorrelation ? ref_cl.const_data_ptr<opmath_t>() : nullptr;
   const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
-  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, HW, depths.dim() == 4};
+  const InverseDepths<opmath_t> inv{inv_depths.const_data_ptr<opmath_t>(), D, HW, inv_depths.dim() == 4};
   scalar_t* out_p = out.mutable_data_ptr<scalar_t>();
   // Output plane (b, c, d) of HW values.
   auto out_plane = [&](int64_t b, int64_t c, int64_t d) {
@@ -191,21 +250,13 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
 
   const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, L * C));
   at::parallel_for(0, B * D * spans, grain, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTaps<opmath_t>> taps(L);
+    SpanTaps<opmath_t> taps(L);
     std::vector<opmath_t> tile(L * C);  // (L,C) warped span
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / (D * spans), d = (task / spans) % D, p0 = (task % spans) * L;
       const int64_t n = std::min(L, HW - p0);
-      span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps.data());
-      const opmath_t* src_b = src_p + b * HsWs * C;
-      for (int64_t i = 0; i < n; ++i) {
-        opmath_t* t = tile.data() + i * C;
-        if (no_sample(taps[i])) {
-          std::fill(t, t + C, opmath_t(0));
-        } else {
-          sample_channels(src_b, C, Ws, C, taps[i], t);
-        }
-      }
+      span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps);
+      sample_tile(src_p + b * HsWs * C, C, Ws, taps, n, tile.data());
       if (mode == kCorrelation) {
         // Per group, the mean over its C/G channels of ref * warped.
         const opmath_t* r = ref_cl_p + (b * HW + p0) * C;
@@ -221,14 +272,12 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
         }
         continue;
       }
-      const int64_t warped_offset = mode == kConcat ? C : 0;
-      for (int64_t c = 0; c < C; ++c) {
-        if (mode == kConcat) {
+      if (mode == kConcat) {
+        for (int64_t c = 0; c < C; ++c) {
           std::memcpy(out_plane(b, c, d) + p0, ref_p + (b * C + c) * HW + p0, n * sizeof(scalar_t));
         }
-        scalar_t* o = out_plane(b, warped_offset + c, d) + p0;
-        for (int64_t i = 0; i < n; ++i) o[i] = static_cast<scalar_t>(tile[i * C + c]);
       }
+      store_tile(tile.data(), n, C, out_plane(b, mode == kConcat ? C : 0, d) + p0, D * HW);
     }
   });
 }
@@ -243,18 +292,18 @@ void plane_sweep_forward_kernel(const at::Tensor& ref, const at::Tensor& ref_cl,
 template <typename scalar_t>
 void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
                                  const at::Tensor& src_cl, const at::Tensor& proj,
-                                 const at::Tensor& depths, int64_t mode, int64_t groups,
+                                 const at::Tensor& inv_depths, int64_t mode, int64_t groups,
                                  at::Tensor& acc_ref, at::Tensor& acc_src) {
   using opmath_t = at::opmath_type<scalar_t>;
   const int64_t B = ref.size(0), C = ref.size(1), H = ref.size(2), W = ref.size(3);
-  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = depths.size(1);
+  const int64_t Hs = src_cl.size(1), Ws = src_cl.size(2), D = inv_depths.size(1);
   const int64_t Cout = grad.size(1), Cg = C / groups;
   const int64_t HW = H * W, HsWs = Hs * Ws;
   const scalar_t* grad_p = grad.const_data_ptr<scalar_t>();
   const scalar_t* ref_p = ref.const_data_ptr<scalar_t>();
   const opmath_t* src_p = src_cl.const_data_ptr<opmath_t>();
   const opmath_t* proj_p = proj.const_data_ptr<opmath_t>();
-  const InverseDepths<opmath_t> inv{depths.const_data_ptr<opmath_t>(), D, HW, depths.dim() == 4};
+  const InverseDepths<opmath_t> inv{inv_depths.const_data_ptr<opmath_t>(), D, HW, inv_depths.dim() == 4};
   opmath_t* acc_ref_p = mode == kCorrelation ? acc_ref.mutable_data_ptr<opmath_t>() : nullptr;
   opmath_t* acc_src_p = acc_src.mutable_data_ptr<opmath_t>();
   const opmath_t scale = opmath_t(1) / static_cast<opmath_t>(mode == kCorrelation ? Cg : 1);
@@ -266,7 +315,7 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
   const int64_t channels = B * C;
   const int64_t grain = (channels + at::get_num_threads() - 1) / at::get_num_threads();
   at::parallel_for(0, channels, grain, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTaps<opmath_t>> taps;
+    SpanTaps<opmath_t> taps;
     std::vector<opmath_t> acc, gtile, warped;
     for (int64_t b = begin / C; b * C < end; ++b) {
       // This task's channels [c0, c0 + nc) of batch b.
@@ -281,7 +330,7 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
       for (int64_t d = 0; d < D; ++d) {
         for (int64_t p0 = 0; p0 < HW; p0 += L) {
           const int64_t n = std::min(L, HW - p0);
-          span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps.data());
+          span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps);
           for (int64_t j = 0; j < nc; ++j) {
             // The gradient of the warped channel c: concat grad[C+c], warp grad[c],
             // correlation grad[c / Cg] / Cg.
@@ -290,19 +339,20 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
             for (int64_t i = 0; i < n; ++i) gtile[i * nc + j] = static_cast<opmath_t>(g[i]) * scale;
           }
           for (int64_t i = 0; i < n; ++i) {
-            if (no_sample(taps[i])) continue;
+            const BilinearTaps<opmath_t> tap = taps[i];
+            if (no_sample(tap)) continue;
             opmath_t* gt = gtile.data() + i * nc;
             if (mode == kCorrelation) {
               // out[g] = mean over the group's channels of ref[c] * warped[c]:
               // grad_ref[c] = grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
-              sample_channels(src_b, C, Ws, nc, taps[i], warped.data());
+              sample_channels(src_b, C, Ws, nc, tap, warped.data());
               for (int64_t j = 0; j < nc; ++j) {
                 const int64_t offset = (b * C + c0 + j) * HW + p0 + i;
                 acc_ref_p[offset] += gt[j] * warped[j];
                 gt[j] *= static_cast<opmath_t>(ref_p[offset]);
               }
             }
-            scatter_channels(acc.data(), Ws, nc, taps[i], gt);
+            scatter_channels(acc.data(), Ws, nc, tap, gt);
           }
         }
       }
@@ -312,6 +362,16 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
       }
     }
   });
+}
+
+// The inverse depths the kernels sample at, in opmath: 1 / depth where the depth is in (0, inf]
+// (a point in front of the reference camera; 1/inf = 0 is the plane at infinity), NaN for a
+// negative depth, -0 (1/-0 = -inf), -inf (1/-inf = -0) or NaN, which sample nothing.
+at::Tensor sampling_inverse_depths(const at::Tensor& depths, at::ScalarType opmath) {
+  const auto w = depths.to(opmath).reciprocal();
+  const auto in_front = at::logical_and(w.ge(0), at::logical_not(at::signbit(w)));
+  return at::where(in_front, w, at::full({}, std::numeric_limits<double>::quiet_NaN(), w.options()))
+      .contiguous();
 }
 
 // The source channels-last in opmath, (B,Hs,Ws,C), as the kernels read it.
@@ -333,13 +393,13 @@ at::Tensor plane_sweep_volume_cpu(const at::Tensor& ref_in, const at::Tensor& sr
   const auto src = sampling_source(src_in);
   const auto opmath = opmath_dtype(ref.scalar_type());
   const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
-  const auto depths = depths_in.to(opmath).contiguous();
+  const auto inv_depths = sampling_inverse_depths(depths_in, opmath);
   const auto src_cl = channels_last(src, opmath);
   const auto ref_cl = mode == kCorrelation ? channels_last(ref, opmath) : at::Tensor();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
                                   "plane_sweep_volume_cpu", [&] {
                                     plane_sweep_forward_kernel<scalar_t>(ref, ref_cl, src_cl, proj,
-                                                                         depths, mode, groups, out);
+                                                                         inv_depths, mode, groups, out);
                                   });
   return out;
 }
@@ -366,7 +426,7 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   const auto src = sampling_source(src_in);
   const auto opmath = opmath_dtype(ref.scalar_type());
   const auto proj = plane_sweep_projection(K_ref, K_src, src_T_ref, opmath);
-  const auto depths = depths_in.to(opmath).contiguous();
+  const auto inv_depths = sampling_inverse_depths(depths_in, opmath);
   // Accumulators in opmath (for float and double, .to() below returns them as the gradients).
   const auto acc_options = ref.options().dtype(opmath);
   at::Tensor acc_ref = mode == kCorrelation ? at::zeros(ref.sizes(), acc_options) : at::Tensor();
@@ -374,7 +434,7 @@ std::tuple<at::Tensor, at::Tensor> plane_sweep_volume_backward_cpu(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, ref.scalar_type(),
                                   "plane_sweep_volume_backward_cpu", [&] {
                                     plane_sweep_backward_kernel<scalar_t>(
-                                        grad, ref, channels_last(src, opmath), proj, depths, mode,
+                                        grad, ref, channels_last(src, opmath), proj, inv_depths, mode,
                                         groups, acc_ref, acc_src);
                                   });
   // Crop the padding of a source smaller than 2x2 (sampling_source); cast half/bf16 back.

@@ -13,6 +13,7 @@
 // of odd i, and no two threads ever write the same element (no atomics, the same result for
 // any number of threads).
 #include "ops/soft_argmin_depth.h"
+#include "ops/cpu/isa_clones.h"
 
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
@@ -70,7 +71,7 @@ struct Band {
         taps_u(taps), top(D_ * W), bottom(D_ * W), e(D_ * W), m(W), s(W), E(W) {}
 
   // Interpolates the low-resolution rows i0 and i1 of every plane along the width.
-  void load(int64_t i0, int64_t i1) {
+  NASSD_ISA_CLONES void load(int64_t i0, int64_t i1) {
     for (int64_t k = 0; k < D; ++k) {
       const scalar_t* r0 = cost + (k * h + i0) * w;
       const scalar_t* r1 = cost + (k * h + i1) * w;
@@ -86,7 +87,7 @@ struct Band {
 
   // The softmax of one image row at vertical weight t: e = exp(l - m), s, and E = sum e w / s.
   // The rows are distinct buffers (__restrict): the loops over U vectorise.
-  void statistics(T t) {
+  NASSD_ISA_CLONES void statistics(T t) {
     T* __restrict mp = m.data();
     T* __restrict sp = s.data();
     T* __restrict Ep = E.data();
@@ -115,6 +116,47 @@ struct Band {
       }
     }
     for (int64_t U = 0; U < W; ++U) Ep[U] /= sp[U];
+  }
+
+  // After statistics(t) of image row g (W upstream gradients): dL/dl_k = a e_k (w_k - E) with
+  // a = dL/dE / s, added to the band's dL/d(top) with weight 1 - t and dL/d(bottom) with t.
+  NASSD_ISA_CLONES void row_gradient(const T* g, T t, T floor, T* g_top, T* g_bottom) {
+    T* __restrict a = s.data();  // s becomes a = dL/dE / s
+    const T* __restrict Ep = E.data();
+    for (int64_t U = 0; U < W; ++U) {
+      const T Eu = Ep[U];
+      a[U] = Eu > floor ? -g[U] / (Eu * Eu * a[U]) : T(0);
+    }
+    for (int64_t k = 0; k < D; ++k) {
+      const T* __restrict ek = e.data() + k * W;
+      T* __restrict gt = g_top + k * W;
+      T* __restrict gb = g_bottom + k * W;
+      const T wk = inv[k];
+      for (int64_t U = 0; U < W; ++U) {
+        const T gl = a[U] * ek[U] * (wk - Ep[U]);
+        gt[U] += gl * (1 - t);
+        gb[U] += gl * t;
+      }
+    }
+  }
+
+  // The adjoint of load: the band's dL/d(top), dL/d(bottom) to the taps of the low-resolution
+  // rows i0 and i1 of every plane of grad_cost (D,h,w).
+  NASSD_ISA_CLONES void scatter(const T* g_top, const T* g_bottom, int64_t i0, int64_t i1,
+                                T* grad_cost) const {
+    for (int64_t k = 0; k < D; ++k) {
+      T* r0 = grad_cost + (k * h + i0) * w;
+      T* r1 = grad_cost + (k * h + i1) * w;
+      const T* gt = g_top + k * W;
+      const T* gb = g_bottom + k * W;
+      for (int64_t U = 0; U < W; ++U) {
+        const Tap<T>& tx = taps_u[U];
+        r0[tx.i0] += gt[U] * (1 - tx.t);
+        r0[tx.i1] += gt[U] * tx.t;
+        r1[tx.i0] += gb[U] * (1 - tx.t);
+        r1[tx.i1] += gb[U] * tx.t;
+      }
+    }
   }
 };
 
@@ -219,39 +261,9 @@ at::Tensor soft_argmin_depth_backward_cpu(const at::Tensor& grad_in, const at::T
           for (int64_t V = i * factor; V < (i + 1) * factor; ++V) {
             const T t = upsample_tap<T>(V, factor, h).t;
             band.statistics(t);
-            const T* g = gp + (b * H + V) * W;
-            T* __restrict a = band.s.data();  // s becomes a = dL/dE / s
-            for (int64_t U = 0; U < W; ++U) {
-              const T E = band.E[U];
-              a[U] = E > floor ? -g[U] / (E * E * a[U]) : T(0);
-            }
-            for (int64_t k = 0; k < D; ++k) {
-              const T* __restrict ek = band.e.data() + k * W;
-              const T* __restrict Ep = band.E.data();
-              T* __restrict gt = g_top.data() + k * W;
-              T* __restrict gb = g_bottom.data() + k * W;
-              const T wk = band.inv[k];
-              for (int64_t U = 0; U < W; ++U) {
-                const T gl = a[U] * ek[U] * (wk - Ep[U]);
-                gt[U] += gl * (1 - t);
-                gb[U] += gl * t;
-              }
-            }
+            band.row_gradient(gp + (b * H + V) * W, t, floor, g_top.data(), g_bottom.data());
           }
-          T* gc = gcp + b * D * h * w;
-          for (int64_t k = 0; k < D; ++k) {
-            T* r0 = gc + (k * h + first.i0) * w;
-            T* r1 = gc + (k * h + first.i1) * w;
-            const T* gt = g_top.data() + k * W;
-            const T* gb = g_bottom.data() + k * W;
-            for (int64_t U = 0; U < W; ++U) {
-              const Tap<T>& tx = taps_u[U];
-              r0[tx.i0] += gt[U] * (1 - tx.t);
-              r0[tx.i1] += gt[U] * tx.t;
-              r1[tx.i0] += gb[U] * (1 - tx.t);
-              r1[tx.i1] += gb[U] * tx.t;
-            }
-          }
+          band.scatter(g_top.data(), g_bottom.data(), first.i0, first.i1, gcp + b * D * h * w);
         }
       });
     }
