@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "ops/plane_sweep_volume.h"
+#include "ops/cpu/huge_pages.h"
 #include "ops/cpu/isa_clones.h"
 
 namespace nassd {
@@ -389,6 +390,7 @@ at::Tensor plane_sweep_volume_cpu(const at::Tensor& ref_in, const at::Tensor& sr
   const int64_t D = depths_in.size(1);
   auto out = at::empty({B, output_channels(mode, C, groups), D, H, W}, ref_in.options());
   if (out.numel() == 0) return out;
+  advise_huge_pages(out);
   const auto ref = ref_in.contiguous();
   const auto src = sampling_source(src_in);
   const auto opmath = opmath_dtype(ref.scalar_type());
