@@ -107,7 +107,11 @@ def main(argv=None) -> None:
     facts = {"card": _timing.device_name(device), "torch": torch.__version__,
              "commit": _timing.git_commit(), "copy_bandwidth_gbs": bandwidth,
              "command": "python bench/bench_ops.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-             "build": {k: v for k, v in nassd_ext.build_info().items() if k != "parallel_info"}}
+             "build": {k: v for k, v in nassd_ext.build_info().items() if k != "parallel_info"},
+             # Settings that change the references' speed as much as the kernels': torch's CPU
+             # kernel ISA and its allocator's huge pages (THP_MEM_ALLOC_ENABLE=1).
+             "environment": {"cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                             "THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE", "")}}
     for row in rows:
         row.update(card=facts["card"], torch=facts["torch"], commit=facts["commit"])
     print(f"ops on {facts['card']}; torch {facts['torch']}; commit {facts['commit']}; "
