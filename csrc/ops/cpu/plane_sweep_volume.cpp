@@ -180,6 +180,49 @@ NASSD_ISA_CLONES void sample_tile(const T* __restrict image, int64_t C, int64_t 
   }
 }
 
+// The backward's (n,nc) tile of the gradient of the warped channels c0..c0+nc of a span: channel
+// c reads the gradient plane offset + c / div (`grad` is plane 0 of the span, planes `stride`
+// apart), times `scale`.
+template <typename scalar_t, typename T>
+NASSD_ISA_CLONES void load_grad_tile(const scalar_t* grad, int64_t stride, int64_t offset,
+                                     int64_t div, int64_t c0, int64_t nc, int64_t n, T scale,
+                                     T* __restrict tile) {
+  for (int64_t j = 0; j < nc; ++j) {
+    const scalar_t* __restrict g = grad + (offset + (c0 + j) / div) * stride;
+    for (int64_t i = 0; i < n; ++i) tile[i * nc + j] = static_cast<T>(g[i]) * scale;
+  }
+}
+
+// Correlation's share of the backward of a span: out[g] is the mean over the group's channels
+// of ref[c] * warped[c], so grad_ref[c] += grad[g] warped[c] / Cg and the gradient of the warped
+// channel becomes grad[g] ref[c] / Cg (`tile` holds grad[g] / Cg on entry). `ref` and `acc_ref`
+// point at channel c0, pixel p0 of (C,H,W) planes `HW` apart.
+template <typename scalar_t, typename T>
+NASSD_ISA_CLONES void correlation_span(const T* src, int64_t C, int64_t Ws, const SpanTaps<T>& taps,
+                                       int64_t n, int64_t nc, const scalar_t* ref, T* acc_ref,
+                                       int64_t HW, T* __restrict tile, T* __restrict warped) {
+  for (int64_t i = 0; i < n; ++i) {
+    const BilinearTaps<T> tap = taps[i];
+    if (no_sample(tap)) continue;
+    T* gt = tile + i * nc;
+    sample_channels(src, C, Ws, nc, tap, warped);
+    for (int64_t j = 0; j < nc; ++j) {
+      acc_ref[j * HW + i] += gt[j] * warped[j];
+      gt[j] *= static_cast<T>(ref[j * HW + i]);
+    }
+  }
+}
+
+// The adjoint of sampling for a span: the (n,nc) gradient tile into the (Hs,Ws,nc) accumulator.
+template <typename T>
+NASSD_ISA_CLONES void scatter_span(const SpanTaps<T>& taps, int64_t n, int64_t nc, int64_t Ws,
+                                   const T* tile, T* acc) {
+  for (int64_t i = 0; i < n; ++i) {
+    const BilinearTaps<T> tap = taps[i];
+    if (!no_sample(tap)) scatter_channels(acc, Ws, nc, tap, tile + i * nc);
+  }
+}
+
 // The (n,C) tile transposed into C output rows of n values, `plane_stride` apart. By blocks of
 // 16 pixels: a block's rows of the tile stay in registers/L1 while every channel's 16 values are
 // written, so the stores are contiguous and the tile is read once.
@@ -332,29 +375,15 @@ void plane_sweep_backward_kernel(const at::Tensor& grad, const at::Tensor& ref,
         for (int64_t p0 = 0; p0 < HW; p0 += L) {
           const int64_t n = std::min(L, HW - p0);
           span_taps(proj_p + 12 * b, inv, b, d, p0, n, W, Hs, Ws, taps);
-          for (int64_t j = 0; j < nc; ++j) {
-            // The gradient of the warped channel c: concat grad[C+c], warp grad[c],
-            // correlation grad[c / Cg] / Cg.
-            const int64_t c = c0 + j;
-            const scalar_t* g = grad_plane(b, mode == kConcat ? C + c : mode == kWarp ? c : c / Cg, d) + p0;
-            for (int64_t i = 0; i < n; ++i) gtile[i * nc + j] = static_cast<opmath_t>(g[i]) * scale;
+          // The gradient of the warped channel c: concat grad[C+c], warp grad[c], correlation
+          // grad[c / Cg] / Cg.
+          load_grad_tile(grad_plane(b, 0, d) + p0, D * HW, mode == kConcat ? C : 0,
+                         mode == kCorrelation ? Cg : 1, c0, nc, n, scale, gtile.data());
+          if (mode == kCorrelation) {
+            correlation_span(src_b, C, Ws, taps, n, nc, ref_p + (b * C + c0) * HW + p0,
+                             acc_ref_p + (b * C + c0) * HW + p0, HW, gtile.data(), warped.data());
           }
-          for (int64_t i = 0; i < n; ++i) {
-            const BilinearTaps<opmath_t> tap = taps[i];
-            if (no_sample(tap)) continue;
-            opmath_t* gt = gtile.data() + i * nc;
-            if (mode == kCorrelation) {
-              // out[g] = mean over the group's channels of ref[c] * warped[c]:
-              // grad_ref[c] = grad[g] warped[c] / Cg, grad_warped[c] = grad[g] ref[c] / Cg.
-              sample_channels(src_b, C, Ws, nc, tap, warped.data());
-              for (int64_t j = 0; j < nc; ++j) {
-                const int64_t offset = (b * C + c0 + j) * HW + p0 + i;
-                acc_ref_p[offset] += gt[j] * warped[j];
-                gt[j] *= static_cast<opmath_t>(ref_p[offset]);
-              }
-            }
-            scatter_channels(acc.data(), Ws, nc, tap, gt);
-          }
+          scatter_span(taps, n, nc, Ws, gtile.data(), acc.data());
         }
       }
       for (int64_t j = 0; j < nc; ++j) {
