@@ -19,6 +19,9 @@ namespace nassd {
 inline void advise_huge_pages(const at::Tensor& fresh) {
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
   constexpr uintptr_t kHuge = uintptr_t(2) << 20;
+  // Only buffers above glibc's largest mmap threshold (32 MiB), which are mappings of their
+  // own: the advice goes when they are unmapped, never onto heap pages reused by others.
+  if (fresh.nbytes() < (size_t(32) << 20)) return;
   const uintptr_t begin = reinterpret_cast<uintptr_t>(fresh.data_ptr());
   const uintptr_t end = begin + static_cast<uintptr_t>(fresh.nbytes());
   // Only the whole 2 MiB pages inside the buffer: a neighbouring allocation is not touched.
