@@ -7,8 +7,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .backend import SliceNet, checkpointed, resolve_ops
+from .backend import SliceNet, checkpointed, compute_dtype, resolve_ops
 from .cost_volume import convbn_3d, voxel_coordinate_factors, voxel_coordinates
+from .lean_stem import nnet_stem
 from .split_conv import coordinate_conv3d, split_conv3d
 from .regression import upsample_to_image
 
@@ -38,7 +39,9 @@ class NormalHead(nn.Module):
             is split by input channels (:func:`~nassd.models.split_conv.split_conv3d`) over the
             volume's parts, and the coordinate channels contribute through
             :func:`~nassd.models.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor;
-            under checkpointing the 3D layers form one segment around their own.
+            under checkpointing ``wc0`` and the first pool are one node whose backward runs
+            through the planes in chunks (:mod:`~nassd.models.lean_stem`), the other pools
+            segments of their own.
 
     Example:
         >>> head = NormalHead(in_channels=8, ops="reference")
@@ -53,6 +56,7 @@ class NormalHead(nn.Module):
         resolve_ops(ops)
         self.in_channels, self.ops, self.checkpoint = in_channels, ops, checkpoint
         self.efficient = efficient
+        self.stem_planes = None  # planes per chunk of the lean stem's backward (None: auto)
         self.wc0 = nn.Sequential(convbn_3d(in_channels + 3, channels), nn.ReLU(inplace=True),
                                  convbn_3d(channels, channels), nn.ReLU(inplace=True))
         self.pools = nn.ModuleList(
@@ -94,18 +98,23 @@ class NormalHead(nn.Module):
         ck = self.checkpoint
 
         def to_slices(*vs):
-            if self.efficient:  # one segment per layer: a layer's activations at a time
-                x = checkpointed(ck, self.wc0[:2], first_split, *vs)
-                x = checkpointed(ck, self.wc0[2:], self.wc0[2:], x)
+            if self.efficient:  # not checkpointed here (the lean stem is)
+                x = self.wc0[2:](first_split(*vs))
             else:
                 x = checkpointed(ck, self.wc0, first, *vs)
             for pool in self.pools:
                 x = checkpointed(ck, pool, pool, x)
             return x
 
-        # Efficient: one outer segment, so only the D/8 slices are kept between forward and
-        # backward; its recomputation rebuilds the inner segments' inputs.
-        x = checkpointed(ck and self.efficient, self, to_slices, *parts)
+        if ck and self.efficient and torch.is_grad_enabled():
+            # Only the stem's parts (kept by the aggregation anyway) and the pools' inputs
+            # (D/2 planes and less) are kept between forward and backward.
+            factors = voxel_coordinate_factors(depths, K, h, w, dtype=coord_dtype)
+            x = nnet_stem(self, parts, *factors, compute_dtype(parts[0]), self.stem_planes)
+            for pool in self.pools[1:]:
+                x = checkpointed(ck, pool, pool, x)
+        else:
+            x = to_slices(*parts)
         normal = self.slices(x, reduce="normalized_sum", ops=self.ops, checkpoint=ck)
         out_dtype = torch.float64 if parts[0].dtype == torch.float64 else torch.float32
         normal = normal.to(out_dtype)
