@@ -125,25 +125,32 @@ def test_chain_under_bf16_autocast_follows_the_plain_blocks(fresh_seed):
 
 
 class _LiveVolumes(TorchDispatchMode):
-    """Peak number of live storages of at least ``size`` bytes (weak references)."""
+    """Peak number of live storages of at least ``size`` bytes (weak references), not counting
+    those of the tensors in ``before`` (allocated earlier)."""
 
-    def __init__(self, size):
+    def __init__(self, size, before=()):
         super().__init__()
         self.size, self.live, self.peak = size, {}, 0
+        self.before = {t.untyped_storage()._cdata for t in before}
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
         for t in tree_leaves(out):
-            if isinstance(t, torch.Tensor) and t.untyped_storage().nbytes() >= self.size:
+            if (isinstance(t, torch.Tensor) and t.untyped_storage().nbytes() >= self.size
+                    and t.untyped_storage()._cdata not in self.before):
                 self.live[t.untyped_storage()._cdata] = StorageWeakRef(t.untyped_storage())
         self.live = {k: r for k, r in self.live.items() if not r.expired()}
         self.peak = max(self.peak, len(self.live))
         return out
 
 
-def test_chain_backward_keeps_fewer_volumes_than_nested_checkpoints():
+def test_chain_backward_keeps_fewer_volumes_than_nested_checkpoints(monkeypatch):
     from torch._subclasses.fake_tensor import FakeTensorMode
+    from nassd.models import chunked
     from nassd.models.backend import checkpointed
+
+    # Chunks of 2 of the 6 planes: a chunk's temporaries are smaller than a volume, as at scale.
+    monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
 
     def nested(blocks, x0, i):  # the nested segments the chain replaces
         if i == 0:
@@ -161,12 +168,12 @@ def test_chain_backward_keeps_fewer_volumes_than_nested_checkpoints():
             blocks = make_blocks(4, 4, 0).train()
             x0 = torch.randn(shape).requires_grad_(True)
             grad = torch.randn(shape)
-            counter = _LiveVolumes(x0.numel() * 4)
+            counter = _LiveVolumes(x0.numel() * 4, before=(x0, grad))
             y = fn(blocks, x0)
             with counter:  # backward: x0, grad and what the backward allocates
                 torch.autograd.grad(y, [x0, *blocks.parameters()], grad)
             peaks[name] = counter.peak
     # Allocated by the backward and alive together, besides x0 and the chain's output gradient
     # (allocated before): a middle block's recomputed input, the gradient arriving from the
-    # block above it and three working volumes -- six with x0 -- against seven (eight).
-    assert peaks["chain"] <= 5 < peaks["nested"], peaks
+    # block above it and two working volumes -- five with x0 -- against seven (eight).
+    assert peaks["chain"] <= 4 < peaks["nested"], peaks

@@ -3,18 +3,22 @@
 Under checkpointing autograd keeps, for a layer group's backward, every tensor its ops save at
 once. These groups do their own backward instead, in an order that drops each volume of the
 group's size as soon as it has been used, and recompute rather than keep what is cheap: the
-ReLU's mask is taken again from BatchNorm of the kept convolution output (an elementwise pass).
-The convolutions run as often as under ``torch.utils.checkpoint``.
+ReLU's output is taken again from the kept convolution output, plane chunk by plane chunk
+(:mod:`~nassd.models.chunked`), and BatchNorm's backward and the input gradients of C -> C
+convolutions are written over the gradient they come from. The convolutions run as often as
+under ``torch.utils.checkpoint``.
 
 - :func:`residual_chain`: ``dres1..dres4``, ``y_i = y_{i-1} + BN2(conv2(r_i))`` with
   ``r_i = relu(BN1(conv1(y_{i-1})))``. Only the chain's input ``y_0`` is kept for backward (and
   two per-channel statistics per block); block i's backward recomputes its input from ``y_0``
-  (blocks 1..i-1, nothing stored) and keeps at most three working volumes besides its input,
-  ``y_0`` and the gradient from above. Autograd over nested checkpoint segments (one per block,
-  each holding ``y_0``) keeps four there: both convolutions' outputs, the ReLU's output and
-  BN2's output, with the block's recomputed output.
+  (blocks 1..i-1, nothing stored, BatchNorm with the forward's statistics) and keeps at most two
+  working volumes besides its input, ``y_0`` and the gradient from above: conv1's output and
+  conv2's (then its gradients, over its buffer), then conv1's input gradient. Autograd over
+  nested checkpoint segments (one per block, each holding ``y_0``) keeps four there: both
+  convolutions' outputs, the ReLU's output and BN2's output, with the block's recomputed output.
 - :func:`cost_head`: ``classify``, ``conv2(relu(BN(conv1(x))))`` down to one channel; its
-  backward keeps three working volumes where autograd keeps four.
+  backward keeps two working volumes (conv1's output, then its gradient over it; the input
+  gradient) where autograd keeps four.
 
 BatchNorm uses whole-batch statistics in train mode exactly as ``nn.BatchNorm3d`` (the running
 statistics are updated once, by the forward) and the running statistics in eval mode, so the
@@ -30,8 +34,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-_CONV_ARGS = dict(bias_sizes=None, stride=[1, 1, 1], padding=[1, 1, 1], dilation=[1, 1, 1],
-                  transposed=False, output_padding=[0, 0, 0], groups=1)
+from .chunked import (CONV_ARGS, ChunkedBN, chunk_planes, chunks, halo, input_grad_,
+                      weight_grad)
+
 # Each block's tensors as inputs of the Function, in this order: conv1 weight, BN1 weight and
 # bias, conv2 weight, BN2 weight and bias.
 _PER_BLOCK = 6
@@ -69,72 +74,58 @@ def _batch_norm(bn: nn.BatchNorm3d, x: torch.Tensor, weight, bias, update: bool 
                                             batch_stats, momentum, bn.eps)
 
 
-def _batch_norm_backward(bn: nn.BatchNorm3d, grad, x, weight, mean, invstd):
-    """(dL/dx, dL/dweight, dL/dbias) of ``bn`` at x with the statistics of its forward."""
-    batch_stats = _uses_batch_stats(bn)
-    return torch.ops.aten.native_batch_norm_backward(
-        grad, x, weight, None if batch_stats else bn.running_mean,
-        None if batch_stats else bn.running_var, mean, invstd, batch_stats, bn.eps,
-        [True, True, True])
-
-
-def _bn_relu_mask(bn, c, weight, bias):
-    """1 where ``relu(bn(c))`` passes its gradient, else 0 (one new volume, c's dtype)."""
-    return _batch_norm(bn, c, weight, bias)[0].clamp_(min=0).sign_()
-
-
-def _conv_bn_relu_backward(bn, x, weight, bn_weight, bn_bias, mean, invstd, held):
-    """(dL/dx, dL/dweight, dL/dbn_weight, dL/dbn_bias) of ``relu(bn(conv3d(x, weight)))``.
-
-    ``held`` = [conv output, dL/d(ReLU output)], handed over: the caller keeps no reference,
-    so each volume is freed here as soon as it has been used (volumes alive besides x: the two,
-    plus the ReLU mask, then BN's input gradient alone).
-    """
-    c, grad_r = held.pop(0), held.pop(0)
-    grad_r.mul_(_bn_relu_mask(bn, c, bn_weight, bn_bias))
-    grad_c, grad_g, grad_b = _batch_norm_backward(bn, grad_r, c, bn_weight, mean, invstd)
-    del c, grad_r
-    grad_x, grad_w, _ = torch.ops.aten.convolution_backward(
-        grad_c, x, weight, **_CONV_ARGS, output_mask=[True, True, False])
-    return grad_x, grad_w, grad_g, grad_b
-
-
 def _block_forward(block, x, params, update=False):
-    """(y, BN2's mean and invstd) of one block."""
+    """(y, [BN1's mean and invstd, BN2's]) of one block."""
     bn1, bn2 = _layers(block)
     w1, g1, b1, w2, g2, b2 = params
-    r1 = _batch_norm(bn1, F.conv3d(x, w1, padding=1), g1, b1, update)[0].relu_()
-    out, mean2, invstd2 = _batch_norm(bn2, F.conv3d(r1, w2, padding=1), g2, b2, update)
-    return out.add_(x), mean2, invstd2
+    r1, mean1, invstd1 = _batch_norm(bn1, F.conv3d(x, w1, padding=1), g1, b1, update)
+    out, mean2, invstd2 = _batch_norm(bn2, F.conv3d(r1.relu_(), w2, padding=1), g2, b2, update)
+    return out.add_(x), [mean1, invstd1, mean2, invstd2]
 
 
-def _block_backward(block, x, params, mean2, invstd2, grad_y):
+def _norms(block, params, stats, dtype):
+    """The block's two BatchNorms as :class:`~nassd.models.chunked.ChunkedBN` (BN1 with the
+    ReLU after it), with the statistics of the forward."""
+    bn1, bn2 = _layers(block)
+    w1, g1, b1, w2, g2, b2 = params
+    acc = torch.float64 if dtype == torch.float64 else torch.float32
+    return (ChunkedBN(bn1, g1, b1, stats[0], stats[1], acc, relu=True),
+            ChunkedBN(bn2, g2, b2, stats[2], stats[3], acc, relu=False))
+
+
+def _block_recompute(block, x, params, stats):
+    """The block's output again from its input, BatchNorm in place (x and two volumes)."""
+    w1, _, _, w2, _, _ = params
+    norm1, norm2 = _norms(block, params, stats, x.dtype)
+    step = chunk_planes(x)
+    r1 = norm1.apply_(F.conv3d(x, w1, padding=1), step)
+    c2 = F.conv3d(r1, w2, padding=1)
+    del r1
+    return norm2.apply_(c2, step).add_(x)
+
+
+def _block_backward(block, x, params, stats, grad_y):
     """dL/dx and the gradients of ``params`` of one block, from its input and dL/dy.
 
-    The comments count the block's volumes alive besides x and grad_y (and the chain's y_0).
+    The comments list the block's volumes alive besides x and grad_y (and the chain's y_0).
     """
-    bn1, bn2 = _layers(block)
     w1, g1, b1, w2, g2, b2 = params
-    conv_backward = torch.ops.aten.convolution_backward
-    c1 = F.conv3d(x, w1, padding=1)
-    r1, mean1, invstd1 = _batch_norm(bn1, c1, g1, b1)
-    c2 = F.conv3d(r1.relu_(), w2, padding=1)
-    del r1                                                             # c1, c2
-    grad_c2, grad_g2, grad_b2 = _batch_norm_backward(bn2, grad_y, c2, g2, mean2, invstd2)
-    del c2                                                             # c1, grad_c2
-    r1 = _batch_norm(bn1, c1, g1, b1)[0].relu_()                       # + r1
-    grad_w2 = conv_backward(grad_c2, r1, w2, **_CONV_ARGS, output_mask=[False, True, False])[1]
-    del r1
-    # The input gradient reads only the input's shape, which is x's (C -> C blocks, checked by
-    # residual_chain), so r1 is freed first.
-    grad_r1 = conv_backward(grad_c2, x, w2, **_CONV_ARGS,
-                            output_mask=[True, False, False])[0]       # c1, grad_c2, grad_r1
-    del grad_c2
-    held = [c1, grad_r1]
-    del c1, grad_r1
-    grad_x, grad_w1, grad_g1, grad_b1 = _conv_bn_relu_backward(bn1, x, w1, g1, b1, mean1,
-                                                               invstd1, held)
-    return grad_x.add_(grad_y), [grad_w1, grad_g1, grad_b1, grad_w2, grad_g2, grad_b2]
+    norm1, norm2 = _norms(block, params, stats, x.dtype)
+    step = chunk_planes(x)
+    c1 = F.conv3d(x, w1, padding=1)                                    # c1
+    c2 = torch.empty_like(c1)                                          # c1, c2
+    for a, b in chunks(c1.shape[2], step):  # conv2 of relu(BN1(c1)), its input per chunk
+        c2[:, :, a:b] = F.conv3d(norm1.halo(c1, a, b), w2, padding=(0, 1, 1))
+    grad_c2 = norm2.backward_(c2, grad_y, step, out=c2)              # over c2's buffer
+    del c2
+    grad_w2 = weight_grad(grad_c2, lambda a, b: norm1.halo(c1, a, b), w2, step)
+    grad_c1 = norm1.backward_(c1, input_grad_(grad_c2, w2, step), step)
+    del c1, grad_c2                                                    # grad_c1
+    grad_x, grad_w1, _ = torch.ops.aten.convolution_backward(
+        grad_c1, x, w1, **CONV_ARGS, output_mask=[True, True, False])  # grad_c1, grad_x
+    grads = [grad_w1, norm1.sum_gx, norm1.sum_g, grad_w2.to(w2.dtype), norm2.sum_gx,
+             norm2.sum_g]
+    return grad_x.add_(grad_y), [t.to(p.dtype) for t, p in zip(grads, params)]
 
 
 class _Chain:
@@ -143,6 +134,7 @@ class _Chain:
     def __init__(self, blocks: Sequence[nn.Sequential], params: Sequence[torch.Tensor]):
         self.blocks = tuple(blocks)
         self.params = [params[_PER_BLOCK * i:_PER_BLOCK * (i + 1)] for i in range(len(blocks))]
+        self.stats: List[List[torch.Tensor]] = [[] for _ in blocks]  # the forward's BN statistics
 
 
 class _ResidualBlock(torch.autograd.Function):
@@ -154,21 +146,20 @@ class _ResidualBlock(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, chain: _Chain, i: int, y0: torch.Tensor, x: torch.Tensor, *params):
-        y, mean2, invstd2 = _block_forward(chain.blocks[i], x, params, update=True)
+        y, chain.stats[i] = _block_forward(chain.blocks[i], x, params, update=True)
         ctx.chain, ctx.i = chain, i
-        ctx.save_for_backward(y0, *params, mean2, invstd2)
+        ctx.save_for_backward(y0, *params)
         return y
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_y: torch.Tensor):
         chain, i = ctx.chain, ctx.i
-        y0, *params, mean2, invstd2 = ctx.saved_tensors
+        y0, *params = ctx.saved_tensors
         x = y0
         for j in range(i):  # the block's input, recomputed from y0
-            x = _block_forward(chain.blocks[j], x, chain.params[j])[0]
-        grad_x, grads = _block_backward(chain.blocks[i], x, params, mean2, invstd2,
-                                        grad_y)
+            x = _block_recompute(chain.blocks[j], x, chain.params[j], chain.stats[j])
+        grad_x, grads = _block_backward(chain.blocks[i], x, params, chain.stats[i], grad_y)
         return (None, None, None, grad_x, *grads)
 
 
@@ -210,27 +201,36 @@ class _CostHead(torch.autograd.Function):
     @staticmethod
     def forward(ctx, head: nn.Sequential, x: torch.Tensor, w1, g, b, w2):
         _, bn, _ = _head_parts(head)
-        r = _batch_norm(bn, F.conv3d(x, w1, padding=1), g, b, update=True)[0].relu_()
+        r, mean, invstd = _batch_norm(bn, F.conv3d(x, w1, padding=1), g, b, update=True)
         ctx.head = head
-        ctx.save_for_backward(x, w1, g, b, w2)
-        return F.conv3d(r, w2, padding=1)
+        ctx.save_for_backward(x, w1, g, b, w2, mean, invstd)
+        return F.conv3d(r.relu_(), w2, padding=1)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
-        # The comments count the volumes of x's size alive besides x.
-        x, w1, g, b, w2 = ctx.saved_tensors
+        # The comments list the volumes of x's size alive besides x (grad_out has 1 channel).
+        x, w1, gamma, beta, w2, mean, invstd = ctx.saved_tensors
         _, bn, _ = _head_parts(ctx.head)
-        conv_backward = torch.ops.aten.convolution_backward
-        c = F.conv3d(x, w1, padding=1)
-        r, mean, invstd = _batch_norm(bn, c, g, b)
-        grad_r, grad_w2, _ = conv_backward(grad_out, r.relu_(), w2, **_CONV_ARGS,
-                                           output_mask=[True, True, False])  # c, r, grad_r
-        held = [c, grad_r]
-        del r, c, grad_r
-        grad_x, grad_w1, grad_g, grad_b = _conv_bn_relu_backward(bn, x, w1, g, b, mean, invstd,
-                                                                 held)
-        return None, grad_x, grad_w1, grad_g, grad_b, grad_w2
+        acc = torch.float64 if x.dtype == torch.float64 else torch.float32
+        norm = ChunkedBN(bn, gamma, beta, mean, invstd, acc, relu=True)
+        step = chunk_planes(x)
+        c = F.conv3d(x, w1, padding=1)                                     # c
+        grad_w2 = weight_grad(grad_out, lambda a, b: norm.halo(c, a, b), w2, step)
+
+        def grad_r(a, b):  # dL/d relu(BN(c)) of planes [a, b), from grad_out's [a-1, b+1)
+            return F.conv_transpose3d(halo(grad_out, a, b), w2, padding=(2, 1, 1))
+
+        spans = chunks(c.shape[2], step)
+        if norm.batch:
+            for a, b in spans:
+                norm.accumulate(c[:, :, a:b], grad_r(a, b))
+        for a, b in spans:  # dL/dc over c
+            c[:, :, a:b].copy_(norm.grad(c[:, :, a:b], grad_r(a, b)))
+        grad_x, grad_w1, _ = torch.ops.aten.convolution_backward(
+            c, x, w1, **CONV_ARGS, output_mask=[True, True, False])       # dL/dc, grad_x
+        return (None, grad_x, grad_w1, norm.sum_gx.to(gamma.dtype), norm.sum_g.to(beta.dtype),
+                grad_w2.to(w2.dtype))
 
 
 def cost_head(head: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

@@ -37,94 +37,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-from .lean_layers import _batch_norm, _uses_batch_stats
+from .chunked import ChunkedBN, accumulate, chunk_planes, chunks, halo
+from .lean_layers import _batch_norm
 from .split_conv import coordinate_conv3d, split_conv3d
 
-# A chunk's pre-BN output holds at most this many elements (8 planes of 32x270x480, 1080p).
-CHUNK_ELEMENTS = 2 ** 25
 _POOL = dict(stride=(2, 1, 1), padding=(0, 1, 1))
-_HALO = dict(padding=(0, 1, 1))
-
-
-def chunk_planes(channels: int, h: int, w: int, planes: int) -> int:
-    """Planes per chunk for a (B,channels,planes,h,w) output: CHUNK_ELEMENTS, at least 2."""
-    return max(2, min(planes, CHUNK_ELEMENTS // max(1, channels * h * w)))
-
-
-def _chunks(planes: int, step: int):
-    return [(a, min(a + step, planes)) for a in range(0, planes, step)]
-
-
-def _halo(x: torch.Tensor, a: int, b: int) -> torch.Tensor:
-    """Planes ``[a-1, b+1)`` of x (B,C,D,h,w), zero planes outside ``0..D-1``: the input of
-    output planes ``[a, b)`` of a 3x3x3 convolution with depth padding 1."""
-    D = x.shape[2]
-    lo, hi = max(a - 1, 0), min(b + 1, D)
-    xs = x[:, :, lo:hi]
-    if lo == a - 1 and hi == b + 1:
-        return xs
-    return F.pad(xs, (0, 0, 0, 0, lo - (a - 1), (b + 1) - hi))
-
-
-class _BNReLUGrad:
-    """Gradient of ``z = relu(BN(y))`` with respect to y, chunk by chunk along depth.
-
-    Train mode (batch statistics): ``dy = gamma * invstd * (gm - mean(gm) - xhat * mean(gm *
-    xhat))``, ``gm = dz * [z > 0]``, ``xhat = (y - mean) * invstd``, the means over (B, D, h, w):
-    :meth:`accumulate` sees every chunk before :meth:`grad`. Eval mode: ``dy = gamma * invstd *
-    gm`` with the running statistics. ``d gamma = sum gm * xhat``, ``d beta = sum gm`` in both.
-    """
-
-    def __init__(self, bn: nn.BatchNorm3d, gamma, beta, mean, invstd, acc: torch.dtype):
-        self.batch = _uses_batch_stats(bn)
-        if not self.batch:
-            mean, invstd = bn.running_mean, (bn.running_var + bn.eps).rsqrt()
-        view = (1, -1, 1, 1, 1)
-        self.mean, self.invstd = mean.to(acc).view(view), invstd.to(acc).view(view)
-        self.gamma, self.beta = gamma.to(acc).view(view), beta.to(acc).view(view)
-        self.acc, self.count = acc, 0
-        self.sum_g = torch.zeros(gamma.shape[0], dtype=acc, device=gamma.device)
-        self.sum_gx = torch.zeros_like(self.sum_g)
-
-    def _masked(self, y, g):
-        xhat = (y.to(self.acc) - self.mean).mul_(self.invstd)
-        gm = torch.where(xhat * self.gamma + self.beta > 0, g.to(self.acc), 0)
-        return xhat, gm
-
-    def accumulate(self, y: torch.Tensor, g: torch.Tensor) -> None:
-        xhat, gm = self._masked(y, g)
-        self.count += gm.numel() // gm.shape[1]
-        self.sum_g += gm.sum((0, 2, 3, 4))
-        self.sum_gx += xhat.mul_(gm).sum((0, 2, 3, 4))
-
-    def grad(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """dL/dy of a chunk; in eval mode its sums are accumulated here (no first pass)."""
-        xhat, gm = self._masked(y, g)
-        if self.batch:
-            gm -= (self.sum_g / self.count).view(1, -1, 1, 1, 1)
-            gm -= xhat.mul_((self.sum_gx / self.count).view(1, -1, 1, 1, 1))
-        else:
-            self.sum_g += gm.sum((0, 2, 3, 4))
-            self.sum_gx += (xhat * gm).sum((0, 2, 3, 4))
-        return gm.mul_(self.gamma * self.invstd).to(y.dtype)
-
-    def apply_(self, y: torch.Tensor, step: int) -> torch.Tensor:
-        """``y = relu(BN(y))`` in place, chunk by chunk (no second volume)."""
-        scale = self.gamma * self.invstd
-        shift = self.beta - self.mean * scale
-        for a, b in _chunks(y.shape[2], step):
-            yc = y[:, :, a:b]
-            yc.copy_(yc.to(self.acc).mul_(scale).add_(shift).clamp_(min=0))
-        return y
-
-
-def _accumulate(total: Optional[torch.Tensor], part: torch.Tensor) -> torch.Tensor:
-    part = part.to(torch.float64 if part.dtype == torch.float64 else torch.float32)
-    return part if total is None else total.add_(part)
 
 
 def _layer_backward(inputs: Callable[[int, int], List[torch.Tensor]],
-                    weights: Sequence[torch.Tensor], grad_out: torch.Tensor, norm: _BNReLUGrad,
+                    weights: Sequence[torch.Tensor], grad_out: torch.Tensor, norm: ChunkedBN,
                     into: Sequence[Optional[torch.Tensor]], step: int) -> List[torch.Tensor]:
     """Weight gradients of ``z = relu(BN(sum_i conv3d(x_i, W_i, padding=1)))``, input
     gradients written into ``into``.
@@ -140,21 +61,21 @@ def _layer_backward(inputs: Callable[[int, int], List[torch.Tensor]],
         The weights' gradients, float32 (float64 for float64 weights).
     """
     D = grad_out.shape[2]
-    chunks = _chunks(D, step)
+    spans = chunks(D, step)
 
     def pre_bn(xs):
         y = None
         for x, w in zip(xs, weights):
-            c = F.conv3d(x, w, **_HALO)
+            c = F.conv3d(x, w, padding=(0, 1, 1))
             y = c if y is None else y.add_(c)
         return y
 
     if norm.batch:
-        for a, b in chunks:
+        for a, b in spans:
             norm.accumulate(pre_bn(inputs(a, b)), grad_out[:, :, a:b])
     grads: List[Optional[torch.Tensor]] = [None] * len(weights)
     carry: List[Optional[torch.Tensor]] = [None] * len(weights)
-    for a, b in chunks:
+    for a, b in spans:
         xs = inputs(a, b)
         gy = norm.grad(pre_bn(xs), grad_out[:, :, a:b])
         for i, (x, w) in enumerate(zip(xs, weights)):
@@ -162,7 +83,7 @@ def _layer_backward(inputs: Callable[[int, int], List[torch.Tensor]],
                 gy, x, w, bias_sizes=None, stride=[1, 1, 1], padding=[0, 1, 1],
                 dilation=[1, 1, 1], transposed=False, output_padding=[0, 0, 0], groups=1,
                 output_mask=[into[i] is not None, True, False])
-            grads[i] = _accumulate(grads[i], gw)
+            grads[i] = accumulate(grads[i], gw)
             if into[i] is None:
                 continue
             # gx holds planes a-1 .. b; planes a-1 and a have the previous chunk's share too.
@@ -179,30 +100,30 @@ def _layer_backward(inputs: Callable[[int, int], List[torch.Tensor]],
 
 
 def _pool_backward(z: torch.Tensor, w: torch.Tensor, grad_out: torch.Tensor,
-                   norm: _BNReLUGrad, step: int) -> torch.Tensor:
+                   norm: ChunkedBN, step: int) -> torch.Tensor:
     """Weight gradient of ``relu(BN(conv3d(z, w, stride=(2,1,1), padding=(0,1,1))))``;
     dL/dz is written over z (output planes ``[a, b)`` read input planes ``[2a, 2b)`` alone)."""
     Dout = grad_out.shape[2]
-    chunks = _chunks(Dout, step)
+    spans = chunks(Dout, step)
     if norm.batch:
-        for a, b in chunks:
+        for a, b in spans:
             norm.accumulate(F.conv3d(z[:, :, 2 * a:2 * b], w, **_POOL), grad_out[:, :, a:b])
     grad_w = None
-    for a, b in chunks:
+    for a, b in spans:
         zc = z[:, :, 2 * a:2 * b]
         gy = norm.grad(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b])
         gz, gw, _ = torch.ops.aten.convolution_backward(
             gy, zc, w, bias_sizes=None, stride=[2, 1, 1], padding=[0, 1, 1], dilation=[1, 1, 1],
             transposed=False, output_padding=[0, 0, 0], groups=1,
             output_mask=[True, True, False])
-        grad_w = _accumulate(grad_w, gw)
+        grad_w = accumulate(grad_w, gw)
         zc.copy_(gz)
     z[:, :, 2 * Dout:].zero_()  # an odd last plane feeds no output
     return grad_w
 
 
 class _Stem:
-    """The layers the node runs, and its chunking (``planes`` None: :func:`chunk_planes`)."""
+    """The layers the node runs, and its chunking (``planes`` None: ``chunk_planes``)."""
 
     def __init__(self, head: nn.Module, n_parts: int, planes: Optional[int]):
         (self.conv1, self.bn1), _, (self.conv2, self.bn2), _ = head.wc0
@@ -210,8 +131,7 @@ class _Stem:
         self.n_parts, self.planes = n_parts, planes
 
     def step(self, x: torch.Tensor) -> int:
-        B, C, D, h, w = x.shape
-        return self.planes or chunk_planes(C, h, w, D)
+        return self.planes or chunk_planes(x)
 
 
 def _first_layer(w1, parts, rx, ry, wd):
@@ -247,9 +167,9 @@ class _StemFunction(torch.autograd.Function):
         parts, rest = rest[:n], rest[n:]
         (w1, g1, b1, w2, g2, b2, wp, gp, bp), (m1, i1, m2, i2, mp, ip) = rest[:9], rest[9:]
         acc = torch.float64 if w1.dtype == torch.float64 else torch.float32
-        norm1 = _BNReLUGrad(stem.bn1, g1, b1, m1, i1, acc)
-        norm2 = _BNReLUGrad(stem.bn2, g2, b2, m2, i2, acc)
-        normp = _BNReLUGrad(stem.bnp, gp, bp, mp, ip, acc)
+        norm1 = ChunkedBN(stem.bn1, g1, b1, m1, i1, acc)
+        norm2 = ChunkedBN(stem.bn2, g2, b2, m2, i2, acc)
+        normp = ChunkedBN(stem.bnp, gp, bp, mp, ip, acc)
         step = stem.step(parts[0])
 
         # 1. The layers' outputs again, BatchNorm in place.
@@ -260,7 +180,7 @@ class _StemFunction(torch.autograd.Function):
         grad_z2 = z2
         del z2
         # 3. wc0's second layer; dL/dz1 replaces z1.
-        grad_w2, = _layer_backward(lambda a, b: [_halo(z1, a, b)], [w2], grad_z2, norm2,
+        grad_w2, = _layer_backward(lambda a, b: [halo(z1, a, b)], [w2], grad_z2, norm2,
                                    [z1], step)
         grad_z1 = z1
         del z1, grad_z2
@@ -275,7 +195,7 @@ class _StemFunction(torch.autograd.Function):
                                 wd[:, None, lo:hi, None, None].to(xy.dtype)
                                 .expand(B, 1, hi - lo, h, w)], 1)
             coords = F.pad(coords, (0, 0, 0, 0, lo - (a - 1), (b + 1) - hi))
-            return [coords] + [_halo(p, a, b) for p in parts]
+            return [coords] + [halo(p, a, b) for p in parts]
 
         into: List[Optional[torch.Tensor]] = [None]
         for i, p in enumerate(parts):
@@ -308,7 +228,8 @@ def nnet_stem(head: nn.Module, parts: Sequence[torch.Tensor], rx: torch.Tensor, 
         parts: (B,C_i,D,h,w) volumes whose channel concatenation is NNet's input.
         rx, ry, wd: :func:`~nassd.models.cost_volume.voxel_coordinate_factors` (no gradient).
         dtype: the compute dtype (autocast's, else the parts').
-        planes: depth planes per chunk of the backward (None: :func:`chunk_planes`).
+        planes: depth planes per chunk of the backward (None:
+            :func:`~nassd.models.chunked.chunk_planes`).
     Returns:
         (B,channels,D//2,h,w) in ``dtype``.
     """
