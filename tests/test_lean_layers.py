@@ -15,6 +15,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
 from conftest import noncontiguous
+from nassd.models import chunked
 from nassd.models.cost_volume import CostAggregation, _block
 from nassd.models.lean_layers import cost_head, residual_chain
 
@@ -49,9 +50,17 @@ def run(fn, blocks, x, grad):
     return y.detach(), gx, gp
 
 
+@pytest.fixture(params=["chunks", "whole"])
+def chunking(request, monkeypatch):
+    """The backward in chunks of 2 planes (as at scale) or of the whole volume."""
+    if request.param == "chunks":
+        monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
+    return request.param
+
+
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
 @pytest.mark.parametrize("momentum", [0.1, None], ids=["momentum", "cumulative"])
-def test_chain_is_the_plain_blocks(device, fresh_seed, train, momentum):
+def test_chain_is_the_plain_blocks(device, fresh_seed, train, momentum, chunking):
     g = torch.Generator().manual_seed(fresh_seed)
     B, C, D, h, w = 2, 3, 5, 4, 6
     x = noncontiguous(torch.randn(B, C, D, h, w, generator=g, dtype=torch.float64).to(device))
@@ -76,7 +85,7 @@ def test_chain_names_a_block_it_cannot_run():
 
 
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
-def test_cost_head_is_the_plain_classify(device, fresh_seed, train):
+def test_cost_head_is_the_plain_classify(device, fresh_seed, train, chunking):
     g = torch.Generator().manual_seed(fresh_seed)
     B, C, D, h, w = 2, 3, 5, 4, 6
     torch.manual_seed(fresh_seed)
@@ -97,7 +106,7 @@ def test_cost_head_is_the_plain_classify(device, fresh_seed, train):
 
 
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
-def test_chain_gradcheck(fresh_seed, train):
+def test_chain_gradcheck(fresh_seed, train, chunking):
     # The parameters' gradients are held to the plain blocks' above; here the input's, against
     # finite differences (train mode's output reads batch statistics only, so the running
     # statistics moving between evaluations change nothing).
@@ -146,7 +155,6 @@ class _LiveVolumes(TorchDispatchMode):
 
 def test_chain_backward_keeps_fewer_volumes_than_nested_checkpoints(monkeypatch):
     from torch._subclasses.fake_tensor import FakeTensorMode
-    from nassd.models import chunked
     from nassd.models.backend import checkpointed
 
     # Chunks of 2 of the 6 planes: a chunk's temporaries are smaller than a volume, as at scale.

@@ -1,0 +1,93 @@
+"""nassd.models.chunked: the depth-chunked backward pieces against autograd of the plain layers.
+
+Every piece is run with several chunk sizes (one plane's chunk excluded where the op needs two),
+on odd sizes and non-contiguous inputs, in float64, train and eval mode.
+"""
+import pytest
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from conftest import noncontiguous
+from nassd.models.chunked import ChunkedBN, halo, input_grad_, weight_grad
+
+
+def _rand(g, *shape, device):
+    return torch.randn(*shape, generator=g, dtype=torch.float64).to(device)
+
+
+def _bn(C, seed, train, device):
+    torch.manual_seed(seed)
+    bn = nn.BatchNorm3d(C).double().to(device).train(train)
+    nn.init.uniform_(bn.weight, 0.5, 1.5)
+    nn.init.uniform_(bn.bias, -0.5, 0.5)
+    bn.running_mean.uniform_(-0.2, 0.2)
+    bn.running_var.uniform_(0.5, 2.0)
+    return bn
+
+
+@pytest.mark.parametrize("step", [1, 2, 3, 7])
+def test_input_grad_is_the_convolutions_input_gradient(device, fresh_seed, step):
+    g = torch.Generator().manual_seed(fresh_seed)
+    B, C, D, h, w = 2, 3, 7, 5, 6
+    x = _rand(g, B, C, D, h, w, device=device).requires_grad_(True)
+    weight = _rand(g, C, C, 3, 3, 3, device=device)
+    grad = _rand(g, B, C, D, h, w, device=device)
+    expected, = torch.autograd.grad(F.conv3d(x, weight, padding=1), x, grad)
+    buffer = grad.clone()
+    got = input_grad_(buffer, weight, step)
+    assert got.data_ptr() == buffer.data_ptr()
+    torch.testing.assert_close(got, expected, atol=1e-12, rtol=1e-10)
+
+
+def test_input_grad_needs_a_square_weight():
+    with pytest.raises(ValueError, match="map C to C channels"):
+        input_grad_(torch.zeros(1, 2, 3, 3, 3), torch.zeros(2, 3, 3, 3, 3), 2)
+
+
+@pytest.mark.parametrize("step", [1, 2, 5])
+def test_weight_grad_over_halo_chunks(device, fresh_seed, step):
+    g = torch.Generator().manual_seed(fresh_seed)
+    x = noncontiguous(_rand(g, 2, 3, 5, 4, 7, device=device))
+    weight = _rand(g, 4, 3, 3, 3, 3, device=device).requires_grad_(True)
+    grad = _rand(g, 2, 4, 5, 4, 7, device=device)
+    expected, = torch.autograd.grad(F.conv3d(x, weight, padding=1), weight, grad)
+    got = weight_grad(grad, lambda a, b: halo(x, a, b), weight.detach(), step)
+    torch.testing.assert_close(got, expected, atol=1e-12, rtol=1e-10)
+
+
+@pytest.mark.parametrize("relu", [True, False], ids=["relu", "plain"])
+@pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
+@pytest.mark.parametrize("step", [1, 2, 4])
+def test_chunked_bn_is_batchnorm(device, fresh_seed, relu, train, step):
+    g = torch.Generator().manual_seed(fresh_seed)
+    B, C, D, h, w = 2, 3, 5, 4, 3
+    bn = _bn(C, fresh_seed, train, device)
+    y = _rand(g, B, C, D, h, w, device=device).requires_grad_(True)
+    grad = _rand(g, B, C, D, h, w, device=device)
+    state = {k: v.clone() for k, v in bn.state_dict().items()}
+    z = bn(y)
+    z = z.relu() if relu else z
+    expected = torch.autograd.grad(z, [y, bn.weight, bn.bias], grad)
+    bn.load_state_dict(state)  # the statistics the forward used
+    if train:
+        mean = y.detach().mean((0, 2, 3, 4))
+        invstd = (y.detach().var((0, 2, 3, 4), unbiased=False) + bn.eps).rsqrt()
+    else:
+        mean = invstd = None
+    norm = ChunkedBN(bn, bn.weight.detach(), bn.bias.detach(), mean, invstd, torch.float64,
+                     relu=relu)
+    torch.testing.assert_close(norm.apply_(y.detach().clone(), step), z.detach(),
+                               atol=1e-12, rtol=1e-10)
+    buffer = y.detach().clone()
+    got = norm.backward_(y.detach(), grad, step, out=buffer)
+    assert got.data_ptr() == buffer.data_ptr()
+    for a, b in zip((got, norm.sum_gx, norm.sum_g), expected):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+
+
+def test_halo_pads_the_faces_with_zero_planes(fresh_seed):
+    x = torch.randn(1, 2, 4, 3, 3, generator=torch.Generator().manual_seed(fresh_seed))
+    padded = F.pad(x, (0, 0, 0, 0, 1, 1))
+    for a, b in [(0, 1), (0, 4), (1, 3), (3, 4)]:
+        torch.testing.assert_close(halo(x, a, b), padded[:, :, a:b + 2], atol=0, rtol=0)
