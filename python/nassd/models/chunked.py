@@ -14,17 +14,21 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# A chunk's volume holds at most this many elements (4 planes of 32x270x480: 1080p).
+# A chunk holds at most this many elements (4 planes of 32x270x480: 1080p), and at most an
+# eighth of the volume: its float32 temporaries (two, in the BatchNorm gradient) then stay
+# under half a bf16 volume at every size.
 CHUNK_ELEMENTS = 2 ** 24
+CHUNKS_AT_LEAST = 8
 CONV_ARGS = dict(bias_sizes=None, stride=[1, 1, 1], padding=[1, 1, 1], dilation=[1, 1, 1],
                  transposed=False, output_padding=[0, 0, 0], groups=1)
 HALO_ARGS = dict(CONV_ARGS, padding=[0, 1, 1])
 
 
 def chunk_planes(x: torch.Tensor) -> int:
-    """Planes per chunk of a (B,C,D,h,w) volume: CHUNK_ELEMENTS, at least 2 planes."""
-    per_plane = x.shape[0] * x.shape[1] * x.shape[3] * x.shape[4]
-    return max(2, min(x.shape[2], CHUNK_ELEMENTS // max(1, per_plane)))
+    """Planes per chunk of a (B,C,D,h,w) volume (CHUNK_ELEMENTS, CHUNKS_AT_LEAST), at least 2."""
+    per_plane = max(1, x.shape[0] * x.shape[1] * x.shape[3] * x.shape[4])
+    elements = min(CHUNK_ELEMENTS, per_plane * x.shape[2] // CHUNKS_AT_LEAST)
+    return max(2, min(x.shape[2], elements // per_plane))
 
 
 def chunks(planes: int, step: int) -> List[Tuple[int, int]]:
@@ -110,11 +114,11 @@ class ChunkedBN:
         self.sum_gx = torch.zeros_like(self.sum_g)
 
     def _masked(self, y, g):
-        xhat = (y.to(self.acc) - self.mean).mul_(self.invstd)
+        # Two temporaries of the chunk's size in float32 (xhat, gm), besides a mask.
+        xhat = y.to(self.acc, copy=True).sub_(self.mean).mul_(self.invstd)
+        gm = g.to(self.acc, copy=True)
         if self.relu:
-            gm = torch.where(xhat * self.gamma + self.beta > 0, g.to(self.acc), 0)
-        else:
-            gm = g.to(self.acc, copy=True)
+            gm.mul_(torch.addcmul(self.beta, xhat, self.gamma) > 0)
         return xhat, gm
 
     def accumulate(self, y: torch.Tensor, g: torch.Tensor) -> None:
