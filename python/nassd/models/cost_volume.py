@@ -8,6 +8,7 @@ import torch.nn as nn
 
 from .backend import checkpointed, compute_dtype, resolve_ops
 from .lean_layers import cost_head, residual_chain
+from .lean_sweep import sweep_block
 from .split_conv import sweep_conv3d
 
 
@@ -104,11 +105,14 @@ class CostAggregation(nn.Module):
                 ) -> Tuple[torch.Tensor, Union[torch.Tensor, Tuple[torch.Tensor, torch.Tensor]]]:
         """ref_feat, src_feat (B,C,h,w); K (B,3,3) at the features' resolution; depths (B,D)."""
         ck = self.checkpoint
-        x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref, depths)
         if ck and self.efficient and torch.is_grad_enabled():
+            x0 = sweep_block(self.dres0, resolve_ops(self.ops), self.cost_mode, self.groups,
+                             ref_feat, src_feat, K, src_T_ref, depths, compute_dtype(ref_feat))
             x = residual_chain(self.dres, x0, compute_dtype(x0))
             cost = cost_head(self.classify, x, compute_dtype(x))
         else:
+            x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref,
+                              depths)
             x = self._residuals(x0)
             cost = checkpointed(ck, self.classify, self.classify, x)
         return cost, ((x0, x) if self.efficient else torch.cat([x0, x], 1))

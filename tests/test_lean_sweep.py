@@ -1,0 +1,83 @@
+"""nassd.models.lean_sweep against DPSNet's plain first block over the authors' volume:
+``dres0(plane_sweep_volume(...))`` with the reference ops.
+
+Outputs, the features' and every parameter's gradient and the BatchNorm state, in float64,
+concat and correlation, train and eval mode, the backward in chunks of 2 planes and whole;
+float64 gradcheck.
+"""
+import copy
+
+import pytest
+import torch
+import torch.nn as nn
+
+import nassd_ext
+from conftest import noncontiguous
+from nassd.models import chunked
+from nassd.models.cost_volume import CostAggregation
+from nassd.models.lean_sweep import sweep_block
+from nassd_ext import reference
+from test_plane_sweep_volume import make_case
+
+
+def _dres0(cost_mode, C, groups, seed, train):
+    torch.manual_seed(seed)
+    block = CostAggregation(C, 4, cost_mode=cost_mode, groups=groups).dres0
+    for m in block.modules():
+        if isinstance(m, nn.BatchNorm3d):
+            nn.init.uniform_(m.weight, 0.5, 1.5)
+            nn.init.uniform_(m.bias, -0.5, 0.5)
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    return block.double().train(train)
+
+
+def _run(fn, block, ref, src, grad):
+    ref, src = (t.detach().requires_grad_(True) for t in (ref, src))
+    out = fn(block, ref, src)
+    grads = torch.autograd.grad(out, [ref, src, *block.parameters()], grad)
+    return out.detach(), grads
+
+
+@pytest.mark.parametrize("chunks", ["chunks", "whole"])
+@pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
+@pytest.mark.parametrize("cost_mode", ["concat", "correlation"])
+def test_sweep_block_is_the_plain_block(device, fresh_seed, cost_mode, train, chunks,
+                                        monkeypatch):
+    if chunks == "chunks":
+        monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
+    C, groups = 4, 2
+    ref, src, K, _, T, depths = make_case(fresh_seed, B=2, C=C, H=5, W=7, Hs=6, Ws=8, D=7,
+                                          device=device, dtype=torch.float64)
+    ref, src = noncontiguous(ref), noncontiguous(src)
+    plain = _dres0(cost_mode, C, groups, fresh_seed, train).to(device)
+    lean = copy.deepcopy(plain)
+    grad = torch.randn(2, 4, 7, 5, 7, generator=torch.Generator().manual_seed(fresh_seed),
+                       dtype=torch.float64).to(device)
+
+    def authors(block, r, s):
+        return block(reference.plane_sweep_volume(r, s, K, K, T, depths, mode=cost_mode,
+                                                  groups=groups))
+
+    def efficient(block, r, s):
+        return sweep_block(block, nassd_ext, cost_mode, groups, r, s, K, T, depths,
+                           torch.float64)
+
+    out, grads = _run(authors, plain, ref, src, grad)
+    got, got_grads = _run(efficient, lean, ref, src, grad)
+    torch.testing.assert_close(got, out, atol=1e-10, rtol=1e-9)
+    names = ["ref", "src"] + [n for n, _ in plain.named_parameters()]
+    for name, a, b in zip(names, got_grads, grads):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-8, msg=name)
+    for (name, a), b in zip(lean.state_dict().items(), plain.state_dict().values()):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
+
+
+def test_sweep_block_gradcheck(fresh_seed):
+    ref, src, K, _, T, depths = make_case(fresh_seed, B=1, C=2, H=3, W=4, Hs=3, Ws=4, D=4,
+                                          dtype=torch.float64)
+    block = _dres0("concat", 2, 1, fresh_seed, train=True)
+    ref, src = ref.requires_grad_(True), src.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda r, s: sweep_block(block, nassd_ext, "concat", 1, r, s, K, T, depths,
+                                 torch.float64), (ref, src))
