@@ -16,6 +16,19 @@ def tiny_mvdnet(num_planes: int = 16, mindepth: float = 0.5, seed: int = 0, **kw
     return MVDNet(num_planes=num_planes, mindepth=mindepth, **{**TINY, **kwargs})
 
 
+def randomise_batch_norms(module: torch.nn.Module, momentum=0.1) -> torch.nn.Module:
+    """Every BatchNorm3d of module with random affine parameters and running statistics (so
+    that train and eval mode differ, and no parameter is the identity)."""
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.momentum = momentum
+            torch.nn.init.uniform_(m.weight, 0.5, 1.5)
+            torch.nn.init.uniform_(m.bias, -0.5, 0.5)
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    return module
+
+
 def intrinsics(batch: int, height: int, width: int, focal: float = None, dtype=torch.float32):
     focal = focal or 0.9 * width
     K = torch.tensor([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2],

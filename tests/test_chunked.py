@@ -9,6 +9,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from conftest import noncontiguous
+from model_helpers import randomise_batch_norms
 from nassd.models.chunked import ChunkedBN, halo, input_grad_, weight_grad
 
 
@@ -18,12 +19,7 @@ def _rand(g, *shape, device):
 
 def _bn(C, seed, train, device):
     torch.manual_seed(seed)
-    bn = nn.BatchNorm3d(C).double().to(device).train(train)
-    nn.init.uniform_(bn.weight, 0.5, 1.5)
-    nn.init.uniform_(bn.bias, -0.5, 0.5)
-    bn.running_mean.uniform_(-0.2, 0.2)
-    bn.running_var.uniform_(0.5, 2.0)
-    return bn
+    return randomise_batch_norms(nn.BatchNorm3d(C)).double().to(device).train(train)
 
 
 @pytest.mark.parametrize("step", [1, 2, 3, 7])

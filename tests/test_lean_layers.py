@@ -15,25 +15,15 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
 from conftest import noncontiguous
+from model_helpers import randomise_batch_norms
 from nassd.models import chunked
 from nassd.models.cost_volume import CostAggregation, _block
 from nassd.models.lean_layers import cost_head, residual_chain
 
 
-def _randomise_batch_norms(module, momentum):
-    for m in module.modules():
-        if isinstance(m, nn.BatchNorm3d):
-            m.momentum = momentum
-            nn.init.uniform_(m.weight, 0.5, 1.5)
-            nn.init.uniform_(m.bias, -0.5, 0.5)
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 2.0)
-    return module
-
-
 def make_blocks(C, n, seed, momentum=0.1):
     torch.manual_seed(seed)
-    return _randomise_batch_norms(nn.ModuleList(_block(C, C, relu_out=False) for _ in range(n)),
+    return randomise_batch_norms(nn.ModuleList(_block(C, C, relu_out=False) for _ in range(n)),
                                   momentum)
 
 
@@ -89,7 +79,7 @@ def test_cost_head_is_the_plain_classify(device, fresh_seed, train, chunking):
     g = torch.Generator().manual_seed(fresh_seed)
     B, C, D, h, w = 2, 3, 5, 4, 6
     torch.manual_seed(fresh_seed)
-    plain = _randomise_batch_norms(CostAggregation(2, C).classify, 0.1)
+    plain = randomise_batch_norms(CostAggregation(2, C).classify, 0.1)
     plain = plain.double().to(device).train(train)
     lean = copy.deepcopy(plain)
     x = noncontiguous(torch.randn(B, C, D, h, w, generator=g, dtype=torch.float64).to(device))

@@ -8,9 +8,9 @@ import copy
 
 import pytest
 import torch
-import torch.nn as nn
 
 from conftest import noncontiguous
+from model_helpers import randomise_batch_norms
 from nassd.models.cost_volume import voxel_coordinate_factors, voxel_coordinates
 from nassd.models.lean_stem import nnet_stem
 from nassd.models.nnet import NormalHead
@@ -19,14 +19,7 @@ from nassd.models.nnet import NormalHead
 def _head(C, seed, train, momentum=0.1):
     torch.manual_seed(seed)
     head = NormalHead(C, channels=4, widths=(4,), dilations=(1, 1), ops="reference")
-    for m in head.modules():
-        if isinstance(m, nn.BatchNorm3d):
-            m.momentum = momentum
-            nn.init.uniform_(m.weight, 0.5, 1.5)
-            nn.init.uniform_(m.bias, -0.5, 0.5)
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 2.0)
-    return head.double().train(train)
+    return randomise_batch_norms(head, momentum).double().train(train)
 
 
 def _inputs(seed, widths, D, h, w, device):

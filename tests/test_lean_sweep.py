@@ -9,10 +9,10 @@ import copy
 
 import pytest
 import torch
-import torch.nn as nn
 
 import nassd_ext
 from conftest import noncontiguous
+from model_helpers import randomise_batch_norms
 from nassd.models import chunked
 from nassd.models.cost_volume import CostAggregation
 from nassd.models.lean_sweep import sweep_block
@@ -23,13 +23,7 @@ from test_plane_sweep_volume import make_case
 def _dres0(cost_mode, C, groups, seed, train):
     torch.manual_seed(seed)
     block = CostAggregation(C, 4, cost_mode=cost_mode, groups=groups).dres0
-    for m in block.modules():
-        if isinstance(m, nn.BatchNorm3d):
-            nn.init.uniform_(m.weight, 0.5, 1.5)
-            nn.init.uniform_(m.bias, -0.5, 0.5)
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 2.0)
-    return block.double().train(train)
+    return randomise_batch_norms(block).double().train(train)
 
 
 def _run(fn, block, ref, src, grad):

@@ -91,6 +91,11 @@ def input_grad_(grad: torch.Tensor, weight: torch.Tensor, step: int) -> torch.Te
     return grad
 
 
+def uses_batch_stats(bn: nn.BatchNorm3d) -> bool:
+    """Whether ``bn`` normalises with the batch's statistics (train mode, or no running ones)."""
+    return bn.training or (bn.running_mean is None and bn.running_var is None)
+
+
 class ChunkedBN:
     """``z = BN(y)`` (``relu``: ``relu(BN(y))``) applied and differentiated chunk by chunk.
 
@@ -103,7 +108,7 @@ class ChunkedBN:
 
     def __init__(self, bn: nn.BatchNorm3d, gamma, beta, mean, invstd, acc: torch.dtype,
                  relu: bool = True):
-        self.batch = bn.training or (bn.running_mean is None and bn.running_var is None)
+        self.batch = uses_batch_stats(bn)
         if not self.batch:
             mean, invstd = bn.running_mean, (bn.running_var + bn.eps).rsqrt()
         view = (1, -1, 1, 1, 1)

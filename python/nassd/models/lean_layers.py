@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from .chunked import (CONV_ARGS, ChunkedBN, chunk_planes, chunks, halo, input_grad_,
-                      weight_grad)
+                      uses_batch_stats, weight_grad)
 
 # Each block's tensors as inputs of the Function, in this order: conv1 weight, BN1 weight and
 # bias, conv2 weight, BN2 weight and bias.
@@ -56,13 +56,9 @@ def block_parameters(block: nn.Sequential, dtype: torch.dtype) -> List[torch.Ten
             conv2.weight.to(dtype), bn2.weight, bn2.bias]
 
 
-def _uses_batch_stats(bn: nn.BatchNorm3d) -> bool:
-    return bn.training or (bn.running_mean is None and bn.running_var is None)
-
-
 def _batch_norm(bn: nn.BatchNorm3d, x: torch.Tensor, weight, bias, update: bool = False):
     """``bn(x)`` as (output, mean, invstd); running statistics updated only when ``update``."""
-    batch_stats = _uses_batch_stats(bn)
+    batch_stats = uses_batch_stats(bn)
     momentum, running_mean, running_var = 0.0, None, None
     if not batch_stats or (update and bn.track_running_stats):
         running_mean, running_var = bn.running_mean, bn.running_var
