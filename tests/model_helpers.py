@@ -29,6 +29,24 @@ def randomise_batch_norms(module: torch.nn.Module, momentum=0.1) -> torch.nn.Mod
     return module
 
 
+def assert_as_close_as(got, plain, truth, factor: float = 4.0, slack: float = 0.1) -> None:
+    """got and plain: (output, gradients) of a node and of the plain layers under bf16 autocast;
+    truth: the same in float64. Each of got's tensors has plain's dtype and shape, and its error
+    (max abs, relative to truth's largest value) is at most ``factor`` times plain's + slack.
+    At test sizes bf16 through BatchNorm is off by 0.05-0.3 for the plain layers too, varying with
+    the seed; a wrong gradient is off by about 1."""
+    got, plain, truth = ([out, *grads] for out, grads in (got, plain, truth))
+    for i, (a, b, t) in enumerate(zip(got, plain, truth)):
+        if t is None:
+            assert a is None and b is None, i
+            continue
+        assert a.dtype == b.dtype and a.shape == b.shape, (i, a.dtype, b.dtype)
+        scale = t.abs().max().item() or 1.0
+        error = (a.double() - t).abs().max().item() / scale
+        bound = factor * (b.double() - t).abs().max().item() / scale + slack
+        assert error <= bound, f"tensor {i}: error {error:.3g} > {bound:.3g}"
+
+
 def intrinsics(batch: int, height: int, width: int, focal: float = None, dtype=torch.float32):
     focal = focal or 0.9 * width
     K = torch.tensor([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2],

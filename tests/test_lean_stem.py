@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from conftest import noncontiguous
-from model_helpers import randomise_batch_norms
+from model_helpers import assert_as_close_as, randomise_batch_norms
 from nassd.models.cost_volume import voxel_coordinate_factors, voxel_coordinates
 from nassd.models.lean_stem import nnet_stem
 from nassd.models.nnet import NormalHead
@@ -87,3 +87,29 @@ def test_stem_names_a_layer_it_cannot_run():
     parts, depths, K = _inputs(0, (3,), 8, 3, 4, "cpu")
     with pytest.raises(ValueError, match="first pool must be a"):
         _lean(head, parts, depths, K, None)
+
+
+def test_stem_under_bf16_autocast_is_as_close_as_the_plain_layers(fresh_seed):
+    # bf16 rounding through three BatchNorms is far from float64 at test sizes, for the plain
+    # layers too: the node's outputs and gradients must be of the right dtypes and no farther
+    # from the float64 function than the plain layers' under the same autocast.
+    widths, D, h, w = (6, 4), 8, 8, 10
+    base = _head(sum(widths), fresh_seed, train=True)
+    parts, depths, K = _inputs(fresh_seed, widths, D, h, w, "cpu")
+    grad = torch.randn(2, 4, D // 2, h, w, generator=torch.Generator().manual_seed(fresh_seed),
+                       dtype=torch.float64)
+    truth = _run(lambda m, ps: _plain(m, ps, depths, K), copy.deepcopy(base), parts, grad)
+    depths, K = depths.float(), K.float()
+    factors = voxel_coordinate_factors(depths, K, h, w, dtype=torch.float32)
+    coords = voxel_coordinates(depths, K, h, w, dtype=torch.float32)
+
+    def plain(m, ps):
+        return m.pools[0](m.wc0(torch.cat([coords] + list(ps), 1)))
+
+    runs = {}
+    for name, fn in (("plain", plain),
+                     ("lean", lambda m, ps: nnet_stem(m, ps, *factors, torch.bfloat16, 3))):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            runs[name] = _run(fn, copy.deepcopy(base).float(), [p.float() for p in parts],
+                              grad.float())
+    assert_as_close_as(runs["lean"], runs["plain"], truth)

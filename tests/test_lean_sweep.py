@@ -12,10 +12,11 @@ import torch
 
 import nassd_ext
 from conftest import noncontiguous
-from model_helpers import randomise_batch_norms
+from model_helpers import assert_as_close_as, randomise_batch_norms
 from nassd.models import chunked
 from nassd.models.cost_volume import CostAggregation
 from nassd.models.lean_sweep import sweep_block
+from nassd.models.split_conv import sweep_conv3d
 from nassd_ext import reference
 from test_plane_sweep_volume import make_case
 
@@ -75,3 +76,31 @@ def test_sweep_block_gradcheck(fresh_seed):
     assert torch.autograd.gradcheck(
         lambda r, s: sweep_block(block, nassd_ext, "concat", 1, r, s, K, T, depths,
                                  torch.float64), (ref, src))
+
+
+@pytest.mark.parametrize("cost_mode", ["concat", "correlation"])
+def test_sweep_block_under_bf16_autocast_is_as_close_as_the_plain_block(fresh_seed, cost_mode):
+    ref, src, K, _, T, depths = make_case(fresh_seed, B=2, C=8, H=8, W=10, Hs=8, Ws=10, D=8,
+                                          dtype=torch.float64)
+    base = _dres0(cost_mode, 8, 2, fresh_seed, train=True)
+    grad = torch.randn(2, 4, 8, 8, 10, generator=torch.Generator().manual_seed(fresh_seed),
+                       dtype=torch.float64)
+
+    def plain(m, r, s):  # the layers the node replaces: the split first convolution, autograd
+        if cost_mode == "correlation":
+            return m(nassd_ext.plane_sweep_volume(r, s, K, K, T, depths, mode=cost_mode,
+                                                  groups=2))
+        warped = nassd_ext.plane_sweep_volume(r, s, K, K, T, depths, mode="warp")
+        x = m[0][1](sweep_conv3d(m[0][0].weight, r.to(warped.dtype), warped))
+        return m[3](m[2](m[1](x)))
+
+    truth = _run(plain, copy.deepcopy(base), ref, src, grad)
+    K, T, depths = K.float(), T.float(), depths.float()
+    runs = {}
+    for name, fn in (("plain", plain),
+                     ("lean", lambda m, r, s: sweep_block(m, nassd_ext, cost_mode, 2, r, s, K, T,
+                                                          depths, torch.bfloat16))):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            runs[name] = _run(fn, copy.deepcopy(base).float(), ref.float(), src.float(),
+                              grad.float())
+    assert_as_close_as(runs["lean"], runs["plain"], truth)
