@@ -36,6 +36,7 @@ from collections import defaultdict
 from typing import Dict, List
 
 import torch
+from torch.utils._pytree import tree_leaves
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
@@ -53,7 +54,10 @@ class PartTracker:
 
     Every module is hooked, not only the part's top: a checkpoint's recomputation in backward
     calls the inner modules alone. Outside any part the name is ``mvdnet`` in the forward
-    (soft-argmin, loss) and ``backward`` in the backward (gradients of autograd's own).
+    (soft-argmin, loss) and ``backward`` in the backward (gradients of autograd's own) until the
+    backward reaches a part's outputs: a hook on their autograd nodes names the part from there
+    on, so that a custom node's backward (which runs no module hook) is named by its part (a
+    part's own recomputations nest inside).
     """
 
     def __init__(self, model: MVDNet):
@@ -64,6 +68,22 @@ class PartTracker:
             if name in PARTS:
                 self.handles.append(module.register_forward_pre_hook(self._enter(name)))
                 self.handles.append(module.register_forward_hook(self._leave, always_call=True))
+                if qualified == name:
+                    self.handles.append(module.register_forward_hook(self._outputs(name)))
+
+    def _outputs(self, name: str):
+        def hook(module, args, output) -> None:
+            for t in tree_leaves(output):
+                if isinstance(t, torch.Tensor) and t.grad_fn is not None:
+                    t.grad_fn.register_prehook(self._backward_enters(name))
+        return hook
+
+    def _backward_enters(self, name: str):
+        def hook(grad_outputs):
+            # A checkpoint's recomputation may stop early (inside a module, whose exit hook then
+            # never runs), so the stack restarts here.
+            self.stack[:] = [name]
+        return hook
 
     def _enter(self, name: str):
         def hook(module, args) -> None:
