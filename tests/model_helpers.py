@@ -29,12 +29,13 @@ def randomise_batch_norms(module: torch.nn.Module, momentum=0.1) -> torch.nn.Mod
     return module
 
 
-def assert_as_close_as(got, plain, truth, factor: float = 4.0, slack: float = 0.1) -> None:
+def assert_as_close_as(got, plain, truth, factor: float = 1.0, slack: float = 0.03) -> None:
     """got and plain: (output, gradients) of a node and of the plain layers under bf16 autocast;
     truth: the same in float64. Each of got's tensors has plain's dtype and shape, and its error
     (max abs, relative to truth's largest value) is at most ``factor`` times plain's + slack.
-    At test sizes bf16 through BatchNorm is off by 0.05-0.3 for the plain layers too, varying with
-    the seed; a wrong gradient is off by about 1."""
+    At test sizes bf16 through BatchNorm is off by 0.05-0.4 for the layers replaced too, varying
+    with the seed; a node that computes what they compute is within 0.01 of their error, a wrong
+    gradient is off by about 1."""
     got, plain, truth = ([out, *grads] for out, grads in (got, plain, truth))
     for i, (a, b, t) in enumerate(zip(got, plain, truth)):
         if t is None:

@@ -14,6 +14,7 @@ from model_helpers import assert_as_close_as, randomise_batch_norms
 from nassd.models.cost_volume import voxel_coordinate_factors, voxel_coordinates
 from nassd.models.lean_stem import nnet_stem
 from nassd.models.nnet import NormalHead
+from nassd.models.split_conv import coordinate_conv3d, split_conv3d
 
 
 def _head(C, seed, train, momentum=0.1):
@@ -90,9 +91,10 @@ def test_stem_names_a_layer_it_cannot_run():
 
 
 def test_stem_under_bf16_autocast_is_as_close_as_the_plain_layers(fresh_seed):
-    # bf16 rounding through three BatchNorms is far from float64 at test sizes, for the plain
-    # layers too: the node's outputs and gradients must be of the right dtypes and no farther
-    # from the float64 function than the plain layers' under the same autocast.
+    # bf16 rounding through three BatchNorms is far from float64 at test sizes: the node's
+    # outputs and gradients must be of the right dtypes and no farther from the float64
+    # function than the layers it replaces (the split first convolution, autograd) under the
+    # same autocast.
     widths, D, h, w = (6, 4), 8, 8, 10
     base = _head(sum(widths), fresh_seed, train=True)
     parts, depths, K = _inputs(fresh_seed, widths, D, h, w, "cpu")
@@ -101,10 +103,11 @@ def test_stem_under_bf16_autocast_is_as_close_as_the_plain_layers(fresh_seed):
     truth = _run(lambda m, ps: _plain(m, ps, depths, K), copy.deepcopy(base), parts, grad)
     depths, K = depths.float(), K.float()
     factors = voxel_coordinate_factors(depths, K, h, w, dtype=torch.float32)
-    coords = voxel_coordinates(depths, K, h, w, dtype=torch.float32)
 
     def plain(m, ps):
-        return m.pools[0](m.wc0(torch.cat([coords] + list(ps), 1)))
+        conv, bn = m.wc0[0]
+        x = coordinate_conv3d(split_conv3d(conv.weight[:, 3:], ps), conv.weight[:, :3], *factors)
+        return m.pools[0](m.wc0[2:](m.wc0[1](bn(x))))
 
     runs = {}
     for name, fn in (("plain", plain),

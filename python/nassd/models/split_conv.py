@@ -11,34 +11,54 @@ The convolutions here are 3x3x3 with padding 1 and stride 1 (DPSNet's ``convbn_3
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 
+from .chunked import chunk_planes, chunks
 
-def _depth_taps(weight: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
-    """conv2d of (B,C,h,w) ``planes`` with each depth tap of ``weight`` (Cout,C,3,3,3).
+
+def _opmath(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the 2D shares are formed in: float32 for bf16/fp16 volumes."""
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
+def _depth_taps(weight: torch.Tensor, planes: torch.Tensor, dtype=None) -> torch.Tensor:
+    """conv2d of (B,C,h,w) ``planes`` with each depth tap of ``weight`` (Cout,C,3,3,3), in
+    ``dtype`` (default planes').
 
     Returns (B,3,Cout,h,w): tap kd of the kernel applied to the same 2D map.
     """
+    dtype = dtype or planes.dtype
     cout, c = weight.shape[:2]
     taps = weight.permute(2, 0, 1, 3, 4).reshape(3 * cout, c, 3, 3)
-    out = F.conv2d(planes, taps.to(planes.dtype), padding=1)
+    out = F.conv2d(planes.to(dtype), taps.to(dtype), padding=1)
     return out.view(out.shape[0], 3, cout, *out.shape[-2:])
 
 
-def _add_constant_along_depth(out: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
-    """out (B,Cout,D,h,w) += (in place) the 3x3x3 convolution of a volume constant along depth.
+def _add_along_depth(out: torch.Tensor, taps: torch.Tensor,
+                     per_plane: Optional[Callable[[int, int], torch.Tensor]] = None
+                     ) -> torch.Tensor:
+    """out (B,Cout,D,h,w) += (in place) the 3x3x3 convolution of a volume constant along depth,
+    plus ``per_plane(a, b)`` ((B,Cout,b-a,h,w), planes ``[a, b)``) where given.
 
     A volume whose every plane is the same 2D map contributes ``sum_kd taps[kd]`` to a plane
     with both neighbours, and the zero padding along D drops tap 0 at plane 0 and tap 2 at
-    plane D-1 (both for D = 1). ``taps`` (B,3,Cout,h,w) from :func:`_depth_taps`.
+    plane D-1 (both for D = 1). ``taps`` (B,3,Cout,h,w) from :func:`_depth_taps`. The share is
+    formed in taps' dtype, a chunk of planes at a time, and rounded into out once.
     """
     # In place: no convolution's backward reads its output, so no volume is copied.
-    out += taps.sum(1).unsqueeze(2)
-    out[:, :, 0] -= taps[:, 0]
-    out[:, :, -1] -= taps[:, 2]
+    D = out.shape[2]
+    total = taps.sum(1).unsqueeze(2)
+    for a, b in chunks(D, chunk_planes(out)):
+        term = (total.repeat(1, 1, b - a, 1, 1) if per_plane is None
+                else total + per_plane(a, b))
+        if a == 0:
+            term[:, :, 0] -= taps[:, 0]
+        if b == D:
+            term[:, :, -1] -= taps[:, 2]
+        out[:, :, a:b] += term
     return out
 
 
@@ -56,7 +76,7 @@ def sweep_conv3d(weight: torch.Tensor, ref: torch.Tensor, warped: torch.Tensor) 
     """
     c = ref.shape[1]
     out = F.conv3d(warped, weight[:, c:].to(warped.dtype), padding=1)
-    return _add_constant_along_depth(out, _depth_taps(weight[:, :c], ref))
+    return _add_along_depth(out, _depth_taps(weight[:, :c], ref, _opmath(out.dtype)))
 
 
 def coordinate_conv3d(out: torch.Tensor, weight: torch.Tensor, rx: torch.Tensor,
@@ -74,16 +94,16 @@ def coordinate_conv3d(out: torch.Tensor, weight: torch.Tensor, rx: torch.Tensor,
         weight: (Cout, 3, 3, 3, 3), the coordinate channels' kernel.
         rx, ry: (B,h,w) the per-pixel coordinates; w: (B,D) the per-plane one.
     """
-    dtype = out.dtype
-    xy = torch.stack([rx, ry], 1).to(dtype)
-    out = _add_constant_along_depth(out, _depth_taps(weight[:, :2], xy))
-    B, D = w.shape
+    dtype = _opmath(out.dtype)  # both shares formed in float32 for a bf16 volume
+    xy = torch.stack([rx, ry], 1)
     ones = torch.ones(1, 1, *rx.shape[-2:], dtype=dtype, device=out.device)
-    inside = _depth_taps(weight[:, 2:3], ones)[0]               # (3,Cout,h,w): M_kd
+    inside = _depth_taps(weight[:, 2:3], ones, dtype)[0]        # (3,Cout,h,w): M_kd
     shifted = F.pad(w.to(dtype), (1, 1)).unfold(1, 3, 1)        # (B,D,3): w(d + kd - 1)
-    for k in range(3):  # broadcast products added in place: no volume-sized temporary
-        out.addcmul_(shifted[:, None, :, k, None, None], inside[k][None, :, None])
-    return out
+
+    def w_share(a, b):  # planes [a, b) of sum_kd w(d + kd - 1) M_kd
+        return torch.einsum("bdk,kchw->bcdhw", shifted[:, a:b], inside)
+
+    return _add_along_depth(out, _depth_taps(weight[:, :2], xy, dtype), w_share)
 
 
 def split_conv3d(weight: torch.Tensor, parts: Sequence[torch.Tensor]) -> torch.Tensor:
