@@ -11,7 +11,12 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
   (saved tensors, checkpoint inputs and outputs alike): what the backward starts with;
 - the peak of live tensor bytes over the step (a ``TorchDispatchMode`` following every storage
   the step allocates, through weak references), in forward and in backward, with the part
-  running at each peak.
+  running at each peak;
+- the floating-point operations of the step by part and phase (``torch.utils.flop_counter``'s
+  formulas: convolutions, their backwards, matrix products; 2 per multiply-add), recomputations
+  included: the arithmetic a card has to do, against which a measured step time is read. The
+  fused ``slice_net`` op (the context network and NNet's head under ``ops="fused"``) does its
+  convolutions inside its kernels: its formula is here (:func:`slice_net_flops`).
 
 Parameters, their gradients' first allocation aside, and the inputs are not counted (they are
 allocated before the step). On the CPU the step runs on fake tensors (``FakeTensorMode``: shapes
@@ -37,6 +42,7 @@ from typing import Dict, List
 
 import torch
 from torch.utils._pytree import tree_leaves
+from torch.utils.flop_counter import flop_registry
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
@@ -47,6 +53,27 @@ from nassd.models import MVDNet  # noqa: E402
 
 PARTS = ("features", "aggregation", "context", "nnet")
 MB = 2.0 ** 20
+
+
+def slice_net_flops(volume, weights, *args, out_val=None, **kwargs) -> int:
+    """``nassd::slice_net``: each slice through the 3x3 layers, 2 x 9 x Cin x Cout per pixel."""
+    B, _, S, H, W = volume.shape
+    return sum(2 * 9 * B * S * H * W * int(w.shape[0]) * int(w.shape[1]) for w in weights)
+
+
+def slice_net_backward_flops(grad, volume, weights, *args, out_val=None, **kwargs) -> int:
+    """``nassd::_slice_net_backward``: the forward again, then input and weight gradients."""
+    return 3 * slice_net_flops(volume, weights)
+
+
+NASSD_FLOPS = {"nassd::slice_net": slice_net_flops,
+               "nassd::_slice_net_backward": slice_net_backward_flops}
+
+
+def flop_formula(func):
+    """The FLOP count of an op's call (``torch.utils.flop_counter``'s, or ours), or None."""
+    packet = func._overloadpacket
+    return flop_registry.get(packet) or NASSD_FLOPS.get(packet._qualified_op_name)
 
 
 class PartTracker:
@@ -114,6 +141,14 @@ class LiveTensors(LiveStorages):
         self.peaks = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
         self.at_peak: Dict[str, Dict[str, int]] = {}  # phase -> live bytes by allocating part
         self.largest_at_peak: Dict[str, List[tuple]] = {}  # phase -> [(bytes, part, what)]
+        self.flops = defaultdict(lambda: defaultdict(int))  # phase -> part -> FLOP
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = super().__torch_dispatch__(func, types, args, kwargs)
+        count = flop_formula(func)
+        if count is not None:
+            self.flops[self.phase][self.parts.now] += count(*args, **(kwargs or {}), out_val=out)
+        return out
 
     def start_backward(self) -> None:
         self.phase, self.peak = "backward", 0
@@ -192,6 +227,8 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
                peak_backward_at=live.peaks["backward"][1],
                at_peak_forward_mb={k: v / MB for k, v in live.at_peak["forward"].items()},
                at_peak_backward_mb={k: v / MB for k, v in live.at_peak["backward"].items()},
+               tflop={phase: {part: n / 1e12 for part, n in by_part.items()}
+                      for phase, by_part in live.flops.items()},
                largest_at_peak={phase: [(n / MB, part, what) for n, part, what in rows]
                                 for phase, rows in live.largest_at_peak.items()})
     row["peak_mb"] = max(row["peak_forward_mb"], row["peak_backward_mb"])
@@ -214,6 +251,14 @@ def format_row(row: Dict, largest: int = 0) -> str:
     lines.append(f"  peak of live tensors: forward {row['peak_forward_mb']:.0f} MiB (in "
                  f"{row['peak_forward_at']}), backward {row['peak_backward_mb']:.0f} MiB (in "
                  f"{row['peak_backward_at']})")
+    tflop = {phase: sum(by_part.values()) for phase, by_part in row["tflop"].items()}
+    by_part = defaultdict(float)
+    for part_flops in row["tflop"].values():
+        for part, n in part_flops.items():
+            by_part[part] += n
+    lines.append(f"  TFLOP (2 per multiply-add, recomputation included): forward "
+                 f"{tflop.get('forward', 0):.2f}, backward {tflop.get('backward', 0):.2f}; by part: "
+                 + ", ".join(f"{p} {n:.2f}" for p, n in sorted(by_part.items(), key=lambda kv: -kv[1])))
     if largest:
         for phase in ("forward", "backward"):
             lines.append(f"  largest tensors live at the {phase} peak (MiB, part, the op that made it):")

@@ -52,3 +52,21 @@ def test_loss_curve_runs_nassd_train_both_ways(tmp_path):
     saved = json.loads((tmp_path / "loss_curve.json").read_text())
     assert saved["losses"] == losses
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
+
+
+def test_probe_counts_the_arithmetic_of_each_setting():
+    rows = {r["setting"]: r for r in probe_memory.main(
+        ["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos", "authors:fp32",
+         "torch_best:fp32", "efficient:fp32"])}
+    context = {k: (r["tflop"]["forward"]["context"], r["tflop"]["backward"]["context"])
+               for k, r in rows.items()}
+    forward = context["authors"][0]
+    assert forward > 0
+    # The fused slice_net's formula counts what the reference ops' convolutions count.
+    assert context["efficient"][0] == pytest.approx(forward)
+    # Backward: input and weight gradients (2x); under checkpointing the forward again (3x).
+    assert context["authors"][1] == pytest.approx(2 * forward)
+    assert context["torch_best"][1] == pytest.approx(3 * forward)
+    assert context["efficient"][1] == pytest.approx(3 * forward)
+    total = {k: sum(sum(p.values()) for p in r["tflop"].values()) for k, r in rows.items()}
+    assert total["torch_best"] > total["authors"]

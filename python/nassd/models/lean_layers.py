@@ -5,8 +5,10 @@ once. These groups do their own backward instead, in an order that drops each vo
 group's size as soon as it has been used, and recompute rather than keep what is cheap: the
 ReLU's output is taken again from the kept convolution output, plane chunk by plane chunk
 (:mod:`~nassd.models.chunked`), and BatchNorm's backward and the input gradients of C -> C
-convolutions are written over the gradient they come from. The convolutions run as often as
-under ``torch.utils.checkpoint``.
+convolutions are written over the gradient they come from. The price is arithmetic: block i's
+input is recomputed from the chain's input, so four blocks run six block forwards more than
+under ``torch.utils.checkpoint`` with one segment per block (which keeps every block's input);
+the cost head's second convolution's input gradient is taken twice in train mode (one channel).
 
 - :func:`residual_chain`: ``dres1..dres4``, ``y_i = y_{i-1} + BN2(conv2(r_i))`` with
   ``r_i = relu(BN1(conv1(y_{i-1})))``. Only the chain's input ``y_0`` is kept for backward (and

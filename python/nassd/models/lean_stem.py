@@ -17,7 +17,8 @@ BatchNorm statistics. Its backward, given dL/dp for the D/2-plane output p:
    incoming one, frees y and takes the convolution's gradients.
 
 At most three volumes are alive besides the parts and the incoming gradient (half a volume),
-and every convolution runs as often as under ``torch.utils.checkpoint``. The function, its
+for one more run of each of the three convolutions than under ``torch.utils.checkpoint`` (the
+forward of steps 1 and 2 is taken again in 2 and 3 instead of being kept). The function, its
 gradients and the BatchNorm state are those of the plain layers (``nn.BatchNorm3d`` train and
 eval semantics, running statistics updated once by the forward; tested in float64); the
 voxel-coordinate channels enter as in :func:`~nassd.models.split_conv.coordinate_conv3d`, and
