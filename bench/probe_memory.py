@@ -16,7 +16,9 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
   formulas: convolutions, their backwards, matrix products; 2 per multiply-add), recomputations
   included: the arithmetic a card has to do, against which a measured step time is read. The
   fused ``slice_net`` op (the context network and NNet's head under ``ops="fused"``) does its
-  convolutions inside its kernels: its formula is here (:func:`slice_net_flops`).
+  convolutions inside its kernels: its formula is here (:func:`slice_net_flops`);
+- with ``--time-steps N``, the time of a real step by part (:class:`PartTimer`), the last of N,
+  and each part's achieved TFLOP/s against the count above.
 
 Parameters, their gradients' first allocation aside, and the inputs are not counted (they are
 allocated before the step). On the CPU the step runs on fake tensors (``FakeTensorMode``: shapes
@@ -27,8 +29,9 @@ autocast. On CUDA it runs for real and ``torch.cuda.max_memory_allocated`` is pr
     # CPU, the settings at 640x480 and 1920x1080, B=1, bf16:
     PYTHONPATH=.:python python bench/probe_memory.py --sizes 640x480:1 1920x1080:1 \\
         --combos efficient:bf16 torch_best:bf16
-    # GPU, measured:
-    PYTHONPATH=.:python python bench/probe_memory.py --device cuda --sizes 1920x1080:1
+    # GPU, measured, and the time of a step by part (the last of 3 real steps):
+    PYTHONPATH=.:python python bench/probe_memory.py --device cuda --sizes 1920x1080:1 \\
+        --time-steps 3
 """
 from __future__ import annotations
 
@@ -37,8 +40,9 @@ import contextlib
 import json
 import os
 import sys
+import time
 from collections import defaultdict
-from typing import Dict, List
+from typing import Callable, Dict, List, Optional
 
 import torch
 from torch.utils._pytree import tree_leaves
@@ -90,6 +94,7 @@ class PartTracker:
     def __init__(self, model: MVDNet):
         self.stack = ["mvdnet"]
         self.handles = []
+        self.on_switch: Optional[Callable[[], None]] = None  # called after every change
         for qualified, module in model.named_modules():
             name = qualified.split(".")[0]
             if name in PARTS:
@@ -110,15 +115,22 @@ class PartTracker:
             # A checkpoint's recomputation may stop early (inside a module, whose exit hook then
             # never runs), so the stack restarts here.
             self.stack[:] = [name]
+            self._switched()
         return hook
 
     def _enter(self, name: str):
         def hook(module, args) -> None:
             self.stack.append(name)
+            self._switched()
         return hook
 
     def _leave(self, module, args, output) -> None:
         self.stack.pop()
+        self._switched()
+
+    def _switched(self) -> None:
+        if self.on_switch is not None:
+            self.on_switch()
 
     @property
     def now(self) -> str:
@@ -171,6 +183,76 @@ class LiveTensors(LiveStorages):
         for _, n, (part, _) in self.live.values():
             held[part] += n
         return held
+
+
+class PartTimer:
+    """The step's time by phase and part: a mark (a CUDA event, or the clock on the CPU) at
+    every change of :class:`PartTracker`'s running part; each interval goes to the part that
+    ran in it. Events cost no synchronisation, so on CUDA the step runs as it would unhooked."""
+
+    def __init__(self, parts: PartTracker, device: torch.device):
+        self.parts, self.cuda = parts, device.type == "cuda"
+        self.phase = "forward"
+        self.marks: List[tuple] = []  # (event or seconds, phase, part)
+        parts.on_switch = self.mark
+
+    def _now(self):
+        if not self.cuda:
+            return time.perf_counter()
+        event = torch.cuda.Event(enable_timing=True)
+        event.record()
+        return event
+
+    def mark(self) -> None:
+        where = (self.phase, self.parts.now)
+        if not self.marks or self.marks[-1][1:] != where:
+            self.marks.append((self._now(), *where))
+
+    def start_backward(self) -> None:
+        self.phase = "backward"
+        self.mark()
+
+    def finish(self) -> Dict[str, Dict[str, float]]:
+        """Milliseconds by phase and part."""
+        end = self._now()
+        if self.cuda:
+            end.synchronize()
+        ms: Dict[str, Dict[str, float]] = defaultdict(lambda: defaultdict(float))
+        for (t, phase, part), (nxt, *_) in zip(self.marks, self.marks[1:] + [(end,)]):
+            ms[phase][part] += t.elapsed_time(nxt) if self.cuda else 1e3 * (nxt - t)
+        self.parts.on_switch = None
+        return {phase: dict(by_part) for phase, by_part in ms.items()}
+
+
+def time_parts(setting: str, dtype_name: str, size, args) -> Dict[str, Dict[str, float]]:
+    """Milliseconds by phase and part of the last of ``args.time_steps`` real steps (forward,
+    losses, backward; no optimizer) of ``setting`` on ``args.device``, the others warming up."""
+    ops, checkpoint, efficient = SETTINGS[setting]
+    width, height, batch = size
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
+                   efficient=efficient, **(TINY if args.tiny else {})).to(device).train()
+    loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
+    ref, src, K, T, depth, normal = make_batch(width, height, batch, args.views, device,
+                                               planes=args.planes)
+    amp = DTYPES[dtype_name]
+    ms = {}
+    for _ in range(args.time_steps):
+        model.zero_grad(set_to_none=True)
+        parts = PartTracker(model)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        timer = PartTimer(parts, device)
+        timer.mark()
+        with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+            terms = loss_fn(model(ref, src, K, T), depth, normal, K)
+        parts.stack[0] = "backward"
+        timer.start_backward()
+        terms["total"].backward()
+        ms = timer.finish()
+        parts.remove()
+    return ms
 
 
 def probe(setting: str, dtype_name: str, size, args) -> Dict:
@@ -259,6 +341,15 @@ def format_row(row: Dict, largest: int = 0) -> str:
     lines.append(f"  TFLOP (2 per multiply-add, recomputation included): forward "
                  f"{tflop.get('forward', 0):.2f}, backward {tflop.get('backward', 0):.2f}; by part: "
                  + ", ".join(f"{p} {n:.2f}" for p, n in sorted(by_part.items(), key=lambda kv: -kv[1])))
+    if "ms" in row:
+        lines.append("  time of one step by part, ms (TFLOP/s from the count above):")
+        for phase in ("forward", "backward"):
+            by_part = row["ms"].get(phase, {})
+            flops = row["tflop"].get(phase, {})
+            cells = [f"{p} {ms:.1f}" + (f" ({flops[p] / ms * 1e3:.3g})" if flops.get(p) and ms > 0
+                                         else "")
+                     for p, ms in sorted(by_part.items(), key=lambda kv: -kv[1])]
+            lines.append(f"    {phase} {sum(by_part.values()):.1f}: " + ", ".join(cells))
     if largest:
         for phase in ("forward", "backward"):
             lines.append(f"  largest tensors live at the {phase} peak (MiB, part, the op that made it):")
@@ -283,6 +374,9 @@ def main(argv=None) -> List[Dict]:
     parser.add_argument("--tiny", action="store_true", help="small widths (tests)")
     parser.add_argument("--largest", type=int, default=0, metavar="N",
                         help="also list the N largest tensors live at each peak")
+    parser.add_argument("--time-steps", type=int, default=0, metavar="N",
+                        help="also run N real steps on --device and give the last one's time by "
+                             "part (CUDA events; on the CPU the clock, at sizes that fit)")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -292,6 +386,10 @@ def main(argv=None) -> List[Dict]:
         for setting, dtype_name in args.combos:
             row = probe(setting, dtype_name, size, args)
             row.update(torch=torch.__version__, planes=args.planes, views=args.views)
+            if args.time_steps > 0:
+                row["ms"] = time_parts(setting, dtype_name, size, args)
+                if args.device.startswith("cuda"):
+                    row["card"] = torch.cuda.get_device_name()
             rows.append(row)
             print(format_row(row, args.largest), flush=True)
     if args.json:

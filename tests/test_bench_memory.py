@@ -2,6 +2,7 @@
 import json
 import os
 import sys
+import time
 
 import pytest
 
@@ -70,3 +71,15 @@ def test_probe_counts_the_arithmetic_of_each_setting():
     assert context["efficient"][1] == pytest.approx(3 * forward)
     total = {k: sum(sum(p.values()) for p in r["tflop"].values()) for k, r in rows.items()}
     assert total["torch_best"] > total["authors"]
+
+
+def test_probe_times_each_part_of_real_steps():
+    start = time.perf_counter()
+    (row,) = probe_memory.main(["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos",
+                                "efficient:fp32", "--time-steps", "2"])
+    wall_ms = 1e3 * (time.perf_counter() - start)
+    forward, backward = row["ms"]["forward"], row["ms"]["backward"]
+    for part in ("features", "aggregation", "context", "nnet"):
+        assert forward[part] > 0 and backward[part] > 0, (part, row["ms"])
+    # The intervals between marks add up to the timed step, a part of the call.
+    assert 0 < sum(forward.values()) + sum(backward.values()) < wall_ms
