@@ -42,7 +42,7 @@ import os
 import sys
 import time
 from collections import defaultdict
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 from torch.utils._pytree import tree_leaves
@@ -147,8 +147,8 @@ class LiveTensors(LiveStorages):
     live bytes by part and the largest tensors at it.
     """
 
-    def __init__(self, parts: PartTracker):
-        super().__init__()
+    def __init__(self, parts: PartTracker, existing: Sequence[torch.Tensor] = ()):
+        super().__init__(existing)
         self.parts, self.phase = parts, "forward"
         self.peaks = defaultdict(lambda: (0, ""))  # phase -> (bytes, part at the peak)
         self.at_peak: Dict[str, Dict[str, int]] = {}  # phase -> live bytes by allocating part
@@ -291,7 +291,7 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
             torch.cuda.synchronize(device)
             torch.cuda.reset_peak_memory_stats(device)
             base = torch.cuda.memory_allocated(device)
-        live = stack.enter_context(LiveTensors(parts))
+        live = stack.enter_context(LiveTensors(parts, (ref, src, K, T, depth, normal)))
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 terms = loss_fn(model(ref, src, K, T), depth, normal, K)

@@ -25,6 +25,17 @@ def test_live_storages_peak_counts_only_what_is_alive_together():
     assert live.bytes == 0
 
 
+def test_live_storages_leave_out_the_storages_that_existed_before():
+    inputs = torch.empty(1000)
+    live = LiveStorages(existing=[inputs])
+    with live:
+        view = inputs[1:]                # a view of an input: not the step's memory
+        made = view * 2                  # 999 floats
+    live.update()
+    assert live.peak == live.bytes == 999 * 4
+    del view, made
+
+
 def test_traced_peak_grows_with_the_crop_and_shrinks_under_checkpointing(tmp_path):
     small = tiny_config(tmp_path, tmp_path, **{"data.crop": [32, 32]})
     large = tiny_config(tmp_path, tmp_path, **{"data.crop": [64, 64]})

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence
 
 import torch
 from torch.multiprocessing.reductions import StorageWeakRef
@@ -34,13 +34,16 @@ class LiveStorages(TorchDispatchMode):
 
     A storage is alive while anything (a tensor, autograd's saved variables, a view) references
     it: a weak reference to the storage itself tells, whatever holds it. ``tag`` labels a new
-    storage (None here); ``on_peak`` runs whenever the live bytes reach a new peak.
+    storage (None here); ``on_peak`` runs whenever the live bytes reach a new peak. The storages
+    of ``existing`` (tensors made before, e.g. a step's inputs) are never counted, their views
+    included.
     """
 
-    def __init__(self):
+    def __init__(self, existing: Sequence[torch.Tensor] = ()):
         super().__init__()
         self.live: Dict[int, tuple] = {}   # storage id -> (weak reference, bytes, tag)
         self.bytes = self.peak = 0
+        self.existing = {t.untyped_storage()._cdata for t in existing}
 
     def tag(self, func, tensor: torch.Tensor):
         return None
@@ -54,6 +57,8 @@ class LiveStorages(TorchDispatchMode):
             if isinstance(t, torch.Tensor):
                 storage = t.untyped_storage()
                 key = storage._cdata
+                if key in self.existing:
+                    continue
                 if key not in self.live or self.live[key][0].expired():
                     self.live[key] = (StorageWeakRef(storage), storage.nbytes(), self.tag(func, t))
                     self.bytes += storage.nbytes()
