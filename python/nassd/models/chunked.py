@@ -144,12 +144,13 @@ class ChunkedBN:
         return gm.mul_(self.gamma * self.invstd).to(y.dtype)
 
     def backward_(self, y: torch.Tensor, grad: torch.Tensor, step: int,
-                  out: Optional[torch.Tensor] = None) -> torch.Tensor:
+                  out: Optional[torch.Tensor] = None, sums_taken: bool = False) -> torch.Tensor:
         """dL/dy from y (pre-BN) and grad (dL/dz), written over ``out``: grad (default) or y
-        (each chunk is read before it is written)."""
+        (each chunk is read before it is written). ``sums_taken``: :meth:`accumulate` has
+        already seen every chunk."""
         out = grad if out is None else out
         spans = chunks(y.shape[2], step)
-        if self.batch:
+        if self.batch and not sums_taken:
             for a, b in spans:
                 self.accumulate(y[:, :, a:b], grad[:, :, a:b])
         for a, b in spans:

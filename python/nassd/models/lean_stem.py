@@ -7,18 +7,20 @@ once: seven volumes of (B,32,D,h,w), where a training step's memory peaked at la
 resolution. Here the node keeps its input parts (the aggregation keeps them anyway) and the
 BatchNorm statistics. Its backward, given dL/dp for the D/2-plane output p:
 
-1. recomputes ``z1 = relu(BN1(conv1([coords; parts])))`` and ``z2 = relu(BN2(conv2(z1)))``,
-   BatchNorm applied in place (two volumes);
+1. recomputes the pre-BN outputs ``y1 = conv1([coords; parts])`` and ``y2 = conv2(z1)``,
+   ``z1 = relu(BN1(y1))`` formed per chunk of planes with its halo (two volumes);
 2. pool layer: per chunk of output planes ``[a, b)`` (input planes ``[2a, 2b)``: kernel 2,
-   stride 2 along depth, no overlap) recomputes the pre-BN output, takes BN-ReLU's gradient
-   (:class:`~nassd.models.chunked.ChunkedBN`, a first pass for its sums) and writes dL/dz2
-   over z2's own planes;
-3. each ``wc0`` layer: recomputes its pre-BN output y, writes BN-ReLU's gradient over the
-   incoming one, frees y and takes the convolution's gradients.
+   stride 2 along depth, no overlap) forms ``z2 = relu(BN2(y2))``, recomputes the pool's
+   pre-BN output, takes BN-ReLU's gradient (:class:`~nassd.models.chunked.ChunkedBN`, a
+   first pass for its sums) and writes dL/dz2 into a third volume g, BN2's sums taken on
+   the way;
+3. ``wc0``: g becomes dL/dy2 (BN2-ReLU's gradient, in place), dL/dz1 (conv2's input
+   gradient, in place; its weight gradient from z1 per chunk) and dL/dy1 (BN1-ReLU's), from
+   which the parts' and conv1's gradients are taken.
 
-At most three volumes are alive besides the parts and the incoming gradient (half a volume),
-for one more run of each of the three convolutions than under ``torch.utils.checkpoint`` (the
-forward of steps 1 and 2 is taken again in 2 and 3 instead of being kept). The function, its
+At most three volumes are alive besides the parts and the incoming gradient (half a volume).
+The convolutions run as under ``torch.utils.checkpoint``, but for the pool's, which runs
+once more (its BatchNorm's sums need a first pass). The function, its
 gradients and the BatchNorm state are those of the plain layers (``nn.BatchNorm3d`` train and
 eval semantics, running statistics updated once by the forward; tested in float64); the
 voxel-coordinate channels enter as in :func:`~nassd.models.split_conv.coordinate_conv3d`, and
@@ -33,34 +35,41 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-from .chunked import (CONV_ARGS, ChunkedBN, accumulate, chunk_planes, chunks, pad_planes,
-                      weight_grad)
+from .chunked import (CONV_ARGS, ChunkedBN, accumulate, chunk_planes, chunks, input_grad_,
+                      pad_planes, weight_grad)
 from .lean_layers import _batch_norm
 from .split_conv import coordinate_conv3d, split_conv3d
 
 _POOL = dict(stride=(2, 1, 1), padding=(0, 1, 1))
 
 
-def _pool_backward(z: torch.Tensor, w: torch.Tensor, grad_out: torch.Tensor,
-                   norm: ChunkedBN, step: int) -> torch.Tensor:
-    """Weight gradient of ``relu(BN(conv3d(z, w, stride=(2,1,1), padding=(0,1,1))))``;
-    dL/dz is written over z (output planes ``[a, b)`` read input planes ``[2a, 2b)`` alone)."""
+def _pool_backward(y: torch.Tensor, norm_in: ChunkedBN, w: torch.Tensor,
+                   grad_out: torch.Tensor, norm: ChunkedBN, step: int,
+                   out: torch.Tensor) -> torch.Tensor:
+    """Weight gradient of ``relu(BN(conv3d(z, w, stride=(2,1,1), padding=(0,1,1))))`` with
+    ``z = norm_in(y)`` formed per chunk; dL/dz is written into ``out`` (output planes
+    ``[a, b)`` read input planes ``[2a, 2b)`` alone), and ``norm_in`` takes its sums from it."""
     Dout = grad_out.shape[2]
     spans = chunks(Dout, step)
     if norm.batch:
         for a, b in spans:
-            norm.accumulate(F.conv3d(z[:, :, 2 * a:2 * b], w, **_POOL), grad_out[:, :, a:b])
+            zc = norm_in.forward(y[:, :, 2 * a:2 * b])
+            norm.accumulate(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b])
     grad_w = None
     for a, b in spans:
-        zc = z[:, :, 2 * a:2 * b]
+        zc = norm_in.forward(y[:, :, 2 * a:2 * b])
         gy = norm.grad(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b])
         gz, gw, _ = torch.ops.aten.convolution_backward(
             gy, zc, w, bias_sizes=None, stride=[2, 1, 1], padding=[0, 1, 1], dilation=[1, 1, 1],
             transposed=False, output_padding=[0, 0, 0], groups=1,
             output_mask=[True, True, False])
         grad_w = accumulate(grad_w, gw)
-        zc.copy_(gz)
-    z[:, :, 2 * Dout:].zero_()  # an odd last plane feeds no output
+        out[:, :, 2 * a:2 * b].copy_(gz)
+        if norm_in.batch:
+            norm_in.accumulate(y[:, :, 2 * a:2 * b], out[:, :, 2 * a:2 * b])
+    out[:, :, 2 * Dout:].zero_()  # an odd last plane feeds no output
+    if norm_in.batch and y.shape[2] > 2 * Dout:
+        norm_in.accumulate(y[:, :, 2 * Dout:], out[:, :, 2 * Dout:])
     return grad_w
 
 
@@ -114,20 +123,21 @@ class _StemFunction(torch.autograd.Function):
         normp = ChunkedBN(stem.bnp, gp, bp, mp, ip, acc)
         step = stem.step(parts[0])
 
-        # 1. The layers' outputs again, BatchNorm in place.
-        z1 = norm1.apply_(_first_layer(w1, parts, rx, ry, wd), step)
-        z2 = norm2.apply_(F.conv3d(z1, w2, padding=1), step)
-        # 2. The pool layer; dL/dz2 replaces z2.
-        grad_wp = _pool_backward(z2, wp, grad_p, normp, max(1, step // 2))
-        grad_z2 = z2
-        del z2
-        # 3. wc0's second layer, then the first.
-        grad_z2 = norm2.backward_(F.conv3d(z1, w2, padding=1), grad_z2, step)
-        grad_z1, grad_w2, _ = torch.ops.aten.convolution_backward(
-            grad_z2, z1, w2, **CONV_ARGS, output_mask=[True, True, False])
-        del z1, grad_z2
-        grad_y1 = norm1.backward_(_first_layer(w1, parts, rx, ry, wd), grad_z1, step)
-        del grad_z1
+        # 1. The convolutions' outputs y1, y2 again (pre-BN): y2's input relu(BN1(y1)) per
+        #    chunk with its halo.
+        y1 = _first_layer(w1, parts, rx, ry, wd)
+        y2 = torch.empty_like(y1)
+        for a, b in chunks(y1.shape[2], step):
+            y2[:, :, a:b] = F.conv3d(norm1.halo(y1, a, b), w2, padding=(0, 1, 1))
+        # 2. The pool layer over relu(BN2(y2)) per chunk: dL/dz2 into g (BN2's sums on the way).
+        g = torch.empty_like(y2)
+        grad_wp = _pool_backward(y2, norm2, wp, grad_p, normp, max(1, step // 2), out=g)
+        # 3. wc0's second layer, then the first; g becomes dL/dy2, dL/dz1, dL/dy1 in turn.
+        norm2.backward_(y2, g, step, sums_taken=True)
+        del y2
+        grad_w2 = weight_grad(g, lambda a, b: norm1.halo(y1, a, b), w2, step)
+        grad_y1 = norm1.backward_(y1, input_grad_(g, w2, step), step)
+        del y1, g
         grads, grad_w1, c = [], [None], 3   # grad_w1[0]: the coordinates' share, below
         for i, part in enumerate(parts):
             grad_part, grad_w, _ = torch.ops.aten.convolution_backward(
