@@ -68,6 +68,23 @@ def test_sweep_block_is_the_plain_block(device, fresh_seed, cost_mode, train, ch
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
 
 
+@pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
+@pytest.mark.parametrize("cost_mode", ["concat", "correlation"])
+def test_sweep_block_computes_its_output_again(device, fresh_seed, cost_mode, train,
+                                               monkeypatch):
+    monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
+    ref, src, K, _, T, depths = make_case(fresh_seed, B=2, C=4, H=5, W=7, Hs=6, Ws=8, D=7,
+                                          device=device, dtype=torch.float64)
+    block = _dres0(cost_mode, 4, 2, fresh_seed, train).to(device)
+    out, again = sweep_block(block, nassd_ext, cost_mode, 2, ref, src, K, T, depths,
+                             torch.float64, again=True)
+    state = copy.deepcopy(block.state_dict())
+    # The forward's BatchNorm statistics, not new ones; the running statistics untouched.
+    torch.testing.assert_close(again(), out, atol=1e-12, rtol=1e-10)
+    for name, value in block.state_dict().items():
+        torch.testing.assert_close(value, state[name], atol=0, rtol=0, msg=name)
+
+
 def test_sweep_block_gradcheck(fresh_seed):
     ref, src, K, _, T, depths = make_case(fresh_seed, B=1, C=2, H=3, W=4, Hs=3, Ws=4, D=4,
                                           dtype=torch.float64)

@@ -132,13 +132,14 @@ class ChunkedBN:
         self.sum_g += gm.sum((0, 2, 3, 4))
         self.sum_gx += xhat.mul_(gm).sum((0, 2, 3, 4))
 
-    def grad(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """dL/dy of a chunk (y's dtype); in eval mode the sums are taken here (no first pass)."""
+    def grad(self, y: torch.Tensor, g: torch.Tensor, sums: bool = True) -> torch.Tensor:
+        """dL/dy of a chunk (y's dtype); in eval mode the sums are taken here (no first pass),
+        unless ``sums`` is off (a chunk's gradient taken again)."""
         xhat, gm = self._masked(y, g)
         if self.batch:
             gm -= (self.sum_g / self.count).view(1, -1, 1, 1, 1)
             gm -= xhat.mul_((self.sum_gx / self.count).view(1, -1, 1, 1, 1))
-        else:
+        elif sums:
             self.sum_g += gm.sum((0, 2, 3, 4))
             self.sum_gx += (xhat * gm).sum((0, 2, 3, 4))
         return gm.mul_(self.gamma * self.invstd).to(y.dtype)

@@ -106,9 +106,10 @@ class CostAggregation(nn.Module):
         """ref_feat, src_feat (B,C,h,w); K (B,3,3) at the features' resolution; depths (B,D)."""
         ck = self.checkpoint
         if ck and self.efficient and torch.is_grad_enabled():
-            x0 = sweep_block(self.dres0, resolve_ops(self.ops), self.cost_mode, self.groups,
-                             ref_feat, src_feat, K, src_T_ref, depths, compute_dtype(ref_feat))
-            x = residual_chain(self.dres, x0, compute_dtype(x0))
+            x0, x0_again = sweep_block(self.dres0, resolve_ops(self.ops), self.cost_mode,
+                                       self.groups, ref_feat, src_feat, K, src_T_ref, depths,
+                                       compute_dtype(ref_feat), again=True)
+            x = residual_chain(self.dres, x0, compute_dtype(x0), x0_again)
             cost = cost_head(self.classify, x, compute_dtype(x))
         else:
             x0 = checkpointed(ck, self.dres0, self._first, ref_feat, src_feat, K, src_T_ref,

@@ -29,7 +29,7 @@ float64). All convolutions are 3x3x3 with padding 1 and no bias (DPSNet's ``conv
 """
 from __future__ import annotations
 
-from typing import List, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
@@ -129,8 +129,10 @@ def _block_backward(block, x, params, stats, grad_y):
 class _Chain:
     """What every block's node shares: the blocks and their parameters as the nodes take them."""
 
-    def __init__(self, blocks: Sequence[nn.Sequential], params: Sequence[torch.Tensor]):
+    def __init__(self, blocks: Sequence[nn.Sequential], params: Sequence[torch.Tensor],
+                 input_again: Optional[Callable[[], torch.Tensor]] = None):
         self.blocks = tuple(blocks)
+        self.input_again = input_again  # y_0 recomputed (None: each node keeps y_0)
         self.params = [params[_PER_BLOCK * i:_PER_BLOCK * (i + 1)] for i in range(len(blocks))]
         self.stats: List[List[torch.Tensor]] = [[] for _ in blocks]  # the forward's BN statistics
 
@@ -146,23 +148,24 @@ class _ResidualBlock(torch.autograd.Function):
     def forward(ctx, chain: _Chain, i: int, y0: torch.Tensor, x: torch.Tensor, *params):
         y, chain.stats[i] = _block_forward(chain.blocks[i], x, params, update=True)
         ctx.chain, ctx.i = chain, i
-        ctx.save_for_backward(y0, *params)
+        ctx.save_for_backward(*([] if chain.input_again else [y0]), *params)
         return y
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_y: torch.Tensor):
         chain, i = ctx.chain, ctx.i
-        y0, *params = ctx.saved_tensors
-        x = y0
+        saved = list(ctx.saved_tensors)
+        x = chain.input_again() if chain.input_again else saved.pop(0)
+        params = saved
         for j in range(i):  # the block's input, recomputed from y0
             x = _block_recompute(chain.blocks[j], x, chain.params[j], chain.stats[j])
         grad_x, grads = _block_backward(chain.blocks[i], x, params, chain.stats[i], grad_y)
         return (None, None, None, grad_x, *grads)
 
 
-def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor,
-                   dtype: torch.dtype) -> torch.Tensor:
+def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor, dtype: torch.dtype,
+                   input_again: Optional[Callable[[], torch.Tensor]] = None) -> torch.Tensor:
     """``y = y + block(y)`` for each block, with the backward of the module doc.
 
     Args:
@@ -180,7 +183,7 @@ def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor,
                                  f"{channels} to {channels} channels (padding 1, no bias), got "
                                  f"{conv}")
     params = [p for block in blocks for p in block_parameters(block, dtype)]
-    chain = _Chain(blocks, params)
+    chain = _Chain(blocks, params, input_again)
     y0 = y0.to(dtype)
     y = y0
     for i in range(len(blocks)):

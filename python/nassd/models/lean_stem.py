@@ -44,32 +44,46 @@ _POOL = dict(stride=(2, 1, 1), padding=(0, 1, 1))
 
 
 def _pool_backward(y: torch.Tensor, norm_in: ChunkedBN, w: torch.Tensor,
-                   grad_out: torch.Tensor, norm: ChunkedBN, step: int,
-                   out: torch.Tensor) -> torch.Tensor:
+                   grad_out: torch.Tensor, norm: ChunkedBN, step: int) -> torch.Tensor:
     """Weight gradient of ``relu(BN(conv3d(z, w, stride=(2,1,1), padding=(0,1,1))))`` with
-    ``z = norm_in(y)`` formed per chunk; dL/dz is written into ``out`` (output planes
-    ``[a, b)`` read input planes ``[2a, 2b)`` alone), and ``norm_in`` takes its sums from it."""
+    ``z = norm_in(y)`` formed per chunk; dL/dy (through ``norm_in``) is written over y.
+
+    Output planes ``[a, b)`` read input planes ``[2a, 2b)`` alone, so each chunk of y is read
+    before it is written. In train mode ``norm_in``'s sums need every chunk's dL/dz first: dL/dz
+    is taken twice (the pool convolution and its input gradient once more) rather than kept.
+    """
     Dout = grad_out.shape[2]
     spans = chunks(Dout, step)
     if norm.batch:
         for a, b in spans:
             zc = norm_in.forward(y[:, :, 2 * a:2 * b])
             norm.accumulate(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b])
-    grad_w = None
-    for a, b in spans:
+
+    def grad_z(a, b, weight: bool):  # dL/dz of input planes [2a, 2b), and dL/dw's share
         zc = norm_in.forward(y[:, :, 2 * a:2 * b])
-        gy = norm.grad(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b])
+        gy = norm.grad(F.conv3d(zc, w, **_POOL), grad_out[:, :, a:b], sums=weight)
         gz, gw, _ = torch.ops.aten.convolution_backward(
             gy, zc, w, bias_sizes=None, stride=[2, 1, 1], padding=[0, 1, 1], dilation=[1, 1, 1],
             transposed=False, output_padding=[0, 0, 0], groups=1,
-            output_mask=[True, True, False])
-        grad_w = accumulate(grad_w, gw)
-        out[:, :, 2 * a:2 * b].copy_(gz)
-        if norm_in.batch:
-            norm_in.accumulate(y[:, :, 2 * a:2 * b], out[:, :, 2 * a:2 * b])
-    out[:, :, 2 * Dout:].zero_()  # an odd last plane feeds no output
-    if norm_in.batch and y.shape[2] > 2 * Dout:
-        norm_in.accumulate(y[:, :, 2 * Dout:], out[:, :, 2 * Dout:])
+            output_mask=[True, weight, False])
+        return gz, gw
+
+    grad_w = None
+    tail = y[:, :, 2 * Dout:]  # an odd last plane feeds no output: dL/dz = 0 there
+    if norm_in.batch:
+        for a, b in spans:
+            gz, gw = grad_z(a, b, weight=True)
+            grad_w = accumulate(grad_w, gw)
+            norm_in.accumulate(y[:, :, 2 * a:2 * b], gz)
+        if tail.shape[2]:
+            norm_in.accumulate(tail, torch.zeros_like(tail))
+    for a, b in spans:
+        gz, gw = grad_z(a, b, weight=not norm_in.batch)
+        if gw is not None:
+            grad_w = accumulate(grad_w, gw)
+        y[:, :, 2 * a:2 * b].copy_(norm_in.grad(y[:, :, 2 * a:2 * b], gz))
+    if tail.shape[2]:
+        tail.copy_(norm_in.grad(tail, torch.zeros_like(tail)))
     return grad_w
 
 
@@ -129,12 +143,12 @@ class _StemFunction(torch.autograd.Function):
         y2 = torch.empty_like(y1)
         for a, b in chunks(y1.shape[2], step):
             y2[:, :, a:b] = F.conv3d(norm1.halo(y1, a, b), w2, padding=(0, 1, 1))
-        # 2. The pool layer over relu(BN2(y2)) per chunk: dL/dz2 into g (BN2's sums on the way).
-        g = torch.empty_like(y2)
-        grad_wp = _pool_backward(y2, norm2, wp, grad_p, normp, max(1, step // 2), out=g)
-        # 3. wc0's second layer, then the first; g becomes dL/dy2, dL/dz1, dL/dy1 in turn.
-        norm2.backward_(y2, g, step, sums_taken=True)
+        # 2. The pool layer over relu(BN2(y2)) per chunk; dL/dy2 replaces y2.
+        grad_wp = _pool_backward(y2, norm2, wp, grad_p, normp, max(1, step // 2))
+        g = y2
         del y2
+        # 3. wc0: g becomes dL/dz1 (conv2's input gradient, in place; its weight gradient from
+        #    z1 per chunk), then dL/dy1 (BN1-ReLU's).
         grad_w2 = weight_grad(g, lambda a, b: norm1.halo(y1, a, b), w2, step)
         grad_y1 = norm1.backward_(y1, input_grad_(g, w2, step), step)
         del y1, g

@@ -73,6 +73,7 @@ class _SweepBlockFunction(torch.autograd.Function):
         x, m1, i1 = _batch_norm(sweep.bn1, x, g1, b1, update=True)
         x, m2, i2 = _batch_norm(sweep.bn2, F.conv3d(x.relu_(), w2, padding=1), g2, b2,
                                 update=True)
+        sweep.inputs = (K, src_T_ref, depths, ref, src, w1, g1, b1, w2, g2, b2, m1, i1, m2, i2)
         ctx.sweep = sweep
         ctx.save_for_backward(K, src_T_ref, depths, ref, src, w1, g1, b1, w2, g2, b2,
                               m1, i1, m2, i2)
@@ -124,9 +125,23 @@ class _SweepBlockFunction(torch.autograd.Function):
                 bn[0], bn[1], grad_w2.to(w2.dtype), bn[2], bn[3])
 
 
+def _output_again(sweep: _Sweep) -> torch.Tensor:
+    """The node's output again, without autograd, BatchNorm with the forward's statistics
+    (two volumes at once)."""
+    K, src_T_ref, depths, ref, src, w1, g1, b1, w2, g2, b2, m1, i1, m2, i2 = sweep.inputs
+    acc = torch.float64 if w1.dtype == torch.float64 else torch.float32
+    with torch.no_grad():
+        c1 = sweep.first_conv(w1, ref, sweep.volume(ref, src, K, src_T_ref, depths))
+        step = chunk_planes(c1)
+        z1 = ChunkedBN(sweep.bn1, g1, b1, m1, i1, acc, relu=True).apply_(c1, step)
+        c2 = F.conv3d(z1, w2, padding=1)
+        del c1, z1
+        return ChunkedBN(sweep.bn2, g2, b2, m2, i2, acc, relu=True).apply_(c2, step)
+
+
 def sweep_block(block: nn.Sequential, impl: ModuleType, cost_mode: str, groups: int,
                 ref: torch.Tensor, src: torch.Tensor, K: torch.Tensor, src_T_ref: torch.Tensor,
-                depths: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+                depths: torch.Tensor, dtype: torch.dtype, again: bool = False):
     """``dres0`` over the plane sweep (efficient formulation), with the backward of the module
     doc.
 
@@ -137,15 +152,19 @@ def sweep_block(block: nn.Sequential, impl: ModuleType, cost_mode: str, groups: 
         ref, src: (B,C,h,w) features; K (B,3,3) at their resolution; src_T_ref (B,4,4);
             depths (B,D).
         dtype: the compute dtype (autocast's, else the features').
+        again: also return a function that computes the output again (no autograd, the
+            forward's BatchNorm statistics), for a consumer that would rather recompute it
+            than keep it (:func:`~nassd.models.lean_layers.residual_chain`).
     Returns:
-        (B,C,D,h,w) in ``dtype``.
+        (B,C,D,h,w) in ``dtype`` (with ``again``: and the function).
     """
     sweep = _Sweep(block, impl, cost_mode, groups)
     for conv in (sweep.conv1, sweep.conv2):
         if conv.bias is not None or conv.padding != (1, 1, 1) or conv.stride != (1, 1, 1):
             raise ValueError(f"sweep_block: dres0 must be 3x3x3 convolutions with padding 1 and "
                              f"no bias, got {conv}")
-    return _SweepBlockFunction.apply(
+    out = _SweepBlockFunction.apply(
         sweep, K, src_T_ref, depths, ref.to(dtype), src.to(dtype), sweep.conv1.weight.to(dtype),
         sweep.bn1.weight, sweep.bn1.bias, sweep.conv2.weight.to(dtype), sweep.bn2.weight,
         sweep.bn2.bias)
+    return (out, lambda: _output_again(sweep)) if again else out
