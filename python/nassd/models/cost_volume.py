@@ -56,8 +56,9 @@ class CostAggregation(nn.Module):
     convolution reads the reference features as 2D maps and only the warped source half as a
     volume (:func:`~nassd.models.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
     under checkpointing dres1..dres4 and ``classify`` run as the layer groups of
-    :mod:`~nassd.models.lean_layers`, so only dres0's and dres4's outputs are kept between
-    forward and backward and their backwards free every volume as soon as it is used; and the
+    :mod:`~nassd.models.lean_layers`, which keep nothing of the volume's size between forward
+    and backward (dres0's output is computed again from the sweep for their backward, dres4's
+    is kept by the cost head) and free every volume as soon as it is used; and the
     features for NNet are returned as the pair (dres0 output, dres4 output) instead of their
     concatenation.
 

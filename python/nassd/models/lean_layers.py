@@ -12,9 +12,12 @@ the cost head's second convolution's input gradient is taken twice in train mode
 
 - :func:`residual_chain`: ``dres1..dres4``, ``y_i = y_{i-1} + BN2(conv2(r_i))`` with
   ``r_i = relu(BN1(conv1(y_{i-1})))``. Only the chain's input ``y_0`` is kept for backward (and
-  two per-channel statistics per block); block i's backward recomputes its input from ``y_0``
-  (blocks 1..i-1, nothing stored, BatchNorm with the forward's statistics) and keeps at most two
-  working volumes besides its input, ``y_0`` and the gradient from above: conv1's output and
+  two per-channel statistics per block), or not even that: given ``input_again``, each block's
+  backward computes ``y_0`` again (dres0 over the sweep, ``sweep_block(..., again=True)``),
+  which takes one volume off the chain's backward for four more dres0 forwards.
+  Block i's backward recomputes its input from ``y_0`` (blocks 1..i-1, nothing stored,
+  BatchNorm with the forward's statistics) and keeps at most two working volumes besides its
+  input, ``y_0`` and the gradient from above: conv1's output and
   conv2's (then its gradients, over its buffer), then conv1's input gradient. Autograd over
   nested checkpoint segments (one per block, each holding ``y_0``) keeps four there: both
   convolutions' outputs, the ReLU's output and BN2's output, with the block's recomputed output.
@@ -172,6 +175,8 @@ def residual_chain(blocks: Sequence[nn.Sequential], y0: torch.Tensor, dtype: tor
         blocks: DPSNet residual blocks ``[convbn_3d(C, C), ReLU, convbn_3d(C, C)]``.
         y0: (B,C,D,h,w) the chain's input.
         dtype: the compute dtype (autocast's, else y0's).
+        input_again: computes y0 again (no autograd) for each block's backward, so that the
+            chain keeps nothing of the volume's size; None: y0 is kept.
     """
     channels = y0.shape[1]
     for i, block in enumerate(blocks):

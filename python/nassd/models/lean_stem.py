@@ -12,15 +12,17 @@ BatchNorm statistics. Its backward, given dL/dp for the D/2-plane output p:
 2. pool layer: per chunk of output planes ``[a, b)`` (input planes ``[2a, 2b)``: kernel 2,
    stride 2 along depth, no overlap) forms ``z2 = relu(BN2(y2))``, recomputes the pool's
    pre-BN output, takes BN-ReLU's gradient (:class:`~nassd.models.chunked.ChunkedBN`, a
-   first pass for its sums) and writes dL/dz2 into a third volume g, BN2's sums taken on
-   the way;
-3. ``wc0``: g becomes dL/dy2 (BN2-ReLU's gradient, in place), dL/dz1 (conv2's input
-   gradient, in place; its weight gradient from z1 per chunk) and dL/dy1 (BN1-ReLU's), from
-   which the parts' and conv1's gradients are taken.
+   first pass for its sums), then dL/dz2 and BN2-ReLU's gradient, written over y2's chunk; in
+   train mode BN2's sums need every chunk's dL/dz2 first, so dL/dz2 is taken twice rather than
+   kept;
+3. ``wc0``: y2's buffer, now dL/dy2, becomes dL/dz1 (conv2's input gradient, in place; its
+   weight gradient from z1 per chunk) and dL/dy1 (BN1-ReLU's), from which the parts' and
+   conv1's gradients are taken.
 
-At most three volumes are alive besides the parts and the incoming gradient (half a volume).
-The convolutions run as under ``torch.utils.checkpoint``, but for the pool's, which runs
-once more (its BatchNorm's sums need a first pass). The function, its
+At most two volumes are alive besides the parts and the incoming gradient (half a volume),
+and the parts' gradients at the end. The convolutions run as under
+``torch.utils.checkpoint``, but for the pool's: its forward twice more and its input gradient
+once more (the two first passes for the BatchNorms' sums). The function, its
 gradients and the BatchNorm state are those of the plain layers (``nn.BatchNorm3d`` train and
 eval semantics, running statistics updated once by the forward; tested in float64); the
 voxel-coordinate channels enter as in :func:`~nassd.models.split_conv.coordinate_conv3d`, and

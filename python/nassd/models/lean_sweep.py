@@ -15,6 +15,10 @@ The efficient formulation (:func:`~nassd.models.split_conv.sweep_conv3d`): in co
 volume is the warped source half alone, the reference half's share a 2D convolution per depth
 tap; in correlation mode the volume is the correlation. The function, its gradients and the
 BatchNorm state are those of the plain layers (tested in float64).
+
+``sweep_block(..., again=True)`` also gives a function computing the output again from what the
+node keeps (no autograd; the forward's BatchNorm statistics; two volumes at once), so that the
+residual chain after it need not keep the output for its own backward.
 """
 from __future__ import annotations
 
