@@ -68,6 +68,35 @@ def test_chain_is_the_plain_blocks(device, fresh_seed, train, momentum, chunking
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
 
 
+@pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
+def test_chain_with_its_input_computed_again_keeps_no_volume(device, fresh_seed, train, chunking):
+    g = torch.Generator().manual_seed(fresh_seed)
+    B, C, D, h, w = 2, 3, 5, 4, 6
+    x = noncontiguous(torch.randn(B, C, D, h, w, generator=g, dtype=torch.float64).to(device))
+    grad = torch.randn(B, C, D, h, w, generator=g, dtype=torch.float64).to(device)
+    plain = make_blocks(C, 3, fresh_seed).double().to(device).train(train)
+    chain = copy.deepcopy(plain)
+    calls, saved = [], []
+
+    def again():
+        calls.append(1)
+        return x.detach().clone()
+
+    def pack(t):
+        saved.append(t.numel())
+        return t
+
+    expected = run(plain_chain, plain, x, grad)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        got = run(lambda b, t: residual_chain(b, t, torch.float64, again), chain, x, grad)
+    assert saved and max(saved) < x.numel()  # parameters and statistics only
+    assert len(calls) == 3  # once per block's backward
+    for a, b in zip([got[0], got[1], *got[2]], [expected[0], expected[1], *expected[2]]):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+    for (name, a), b in zip(chain.state_dict().items(), plain.state_dict().values()):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
+
+
 def test_chain_names_a_block_it_cannot_run():
     blocks = make_blocks(3, 2, 0)
     with pytest.raises(ValueError, match="block 0 must be 3x3x3 convolutions from 4 to 4"):
