@@ -5,7 +5,8 @@ random images with a small camera motion. Settings:
 
 - ``authors``: ``ops="reference"`` without checkpointing (the original code's way);
 - ``efficient``: fused ops + activation checkpointing + the efficient formulation
-  (``MVDNet(efficient=True)``: split first convolutions, nested recompute segments);
+  (``MVDNet(efficient=True)``: split first convolutions, the 3D layer groups as lean autograd
+  nodes, DESIGN.md Models);
 - ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16);
 - ``fused``: fused ops + the efficient formulation without checkpointing, what ``nassd train``
   runs on a GPU where the step fits without it (``nassd.memory_plan``).
