@@ -55,8 +55,11 @@ def _run(fn, head, parts, grad):
 
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
 @pytest.mark.parametrize("planes", [1, 2, 3, None])
-def test_stem_is_the_plain_layers(device, fresh_seed, train, planes):
-    widths, D, h, w = (3, 2), 9, 4, 5
+@pytest.mark.parametrize("widths", [(3, 2), (4, 4)], ids=["narrow", "C_to_C"])
+def test_stem_is_the_plain_layers(device, fresh_seed, train, planes, widths):
+    # C_to_C: the parts have the stem's width, as in MVDNet, and the last one's gradient is
+    # written over dL/dy1's buffer.
+    D, h, w = 9, 4, 5
     plain = _head(sum(widths), fresh_seed, train).to(device)
     lean = copy.deepcopy(plain)
     parts, depths, K = _inputs(fresh_seed, widths, D, h, w, device)

@@ -19,8 +19,8 @@ BatchNorm statistics. Its backward, given dL/dp for the D/2-plane output p:
    weight gradient from z1 per chunk) and dL/dy1 (BN1-ReLU's), from which the parts' and
    conv1's gradients are taken.
 
-At most two volumes are alive besides the parts and the incoming gradient (half a volume),
-and the parts' gradients at the end. The convolutions run as under
+At most two volumes are alive besides the parts and the incoming gradient (half a volume);
+at the end one part's gradient, the last C-channel part's being written over dL/dy1. The convolutions run as under
 ``torch.utils.checkpoint``, but for the pool's: its forward twice more and its input gradient
 once more (the two first passes for the BatchNorms' sums). The function, its
 gradients and the BatchNorm state are those of the plain layers (``nn.BatchNorm3d`` train and
@@ -154,14 +154,6 @@ class _StemFunction(torch.autograd.Function):
         grad_w2 = weight_grad(g, lambda a, b: norm1.halo(y1, a, b), w2, step)
         grad_y1 = norm1.backward_(y1, input_grad_(g, w2, step), step)
         del y1, g
-        grads, grad_w1, c = [], [None], 3   # grad_w1[0]: the coordinates' share, below
-        for i, part in enumerate(parts):
-            grad_part, grad_w, _ = torch.ops.aten.convolution_backward(
-                grad_y1, part, w1[:, c:c + part.shape[1]], **CONV_ARGS,
-                output_mask=[ctx.needs_input_grad[4 + i], True, False])
-            grads.append(grad_part)
-            grad_w1.append(grad_w)
-            c += part.shape[1]
         # The coordinate channels' weight, over chunks of the (B,3,D,h,w) coordinates.
         B, _, D, h, w = parts[0].shape
         xy = torch.stack([rx, ry], 1).to(parts[0].dtype)
@@ -173,7 +165,23 @@ class _StemFunction(torch.autograd.Function):
                                 .expand(B, 1, hi - lo, h, w)], 1)
             return pad_planes(coords, a - 1, b + 1, D)
 
-        grad_w1[0] = weight_grad(grad_y1, coordinates, w1[:, :3], step).to(w1.dtype)
+        grad_w1 = [weight_grad(grad_y1, coordinates, w1[:, :3], step).to(w1.dtype)]
+        # The parts' shares of conv1. The last part that wants a gradient and maps C channels to
+        # C takes it over dL/dy1's own buffer, once everything else has read it.
+        starts = [3 + sum(p.shape[1] for p in parts[:i]) for i in range(n)]
+        wants = [ctx.needs_input_grad[4 + i] for i in range(n)]
+        over = max((i for i in range(n) if wants[i] and parts[i].shape[1] == w1.shape[0]),
+                   default=None)
+        grads = []
+        for i, part in enumerate(parts):
+            grad_part, grad_w, _ = torch.ops.aten.convolution_backward(
+                grad_y1, part, w1[:, starts[i]:starts[i] + part.shape[1]], **CONV_ARGS,
+                output_mask=[wants[i] and i != over, True, False])
+            grads.append(grad_part)
+            grad_w1.append(grad_w)
+        if over is not None:
+            w_over = w1[:, starts[over]:starts[over] + parts[over].shape[1]]
+            grads[over] = input_grad_(grad_y1, w_over, step)
         grad_w1 = torch.cat(grad_w1, 1)
         bn_grads = []
         for norm, gamma in ((norm1, g1), (norm2, g2), (normp, gp)):
