@@ -86,10 +86,15 @@ def test_agreement_thresholds(scene):
     _, views = scene
     depth, K = views["depths"][0], views["K"][0]
     T = views["poses"][1] @ torch.linalg.inv(views["poses"][0])
-    # inside the 1% depth threshold the overlap agrees; 3% off, only chance coincidences do
-    for scale, lo, hi in ((1.0, 0.2, 1.0), (1.004, 0.2, 1.0), (1.03, 0.0, 0.02)):
-        agree, _ = check_consistency(depth * scale, K, views["depths"][1], K, T)
-        assert lo <= agree.double().mean() <= hi
+    # How much of view 0 the ground truth of view 1 confirms depends on the random cameras'
+    # overlap and occlusions (13-85% over 300 seeds): the bounds are relative to it. Inside the
+    # 1% depth threshold the same pixels agree; 3% off, only chance coincidences do.
+    def agreement(scale):
+        return check_consistency(depth * scale, K, views["depths"][1], K, T)[0].double().mean()
+    overlap = agreement(1.0)
+    assert overlap > 0.05
+    assert agreement(1.004) >= 0.95 * overlap
+    assert agreement(1.03) <= 0.02 * overlap
     # the agreeing source points are the reference's own points, back in its frame
     agree, back = check_consistency(depth, K, views["depths"][1], K, T)
     relative = (back[2] - depth).abs() / depth
