@@ -19,6 +19,9 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
   convolutions inside its kernels: its formula is here (:func:`slice_net_flops`);
 - with ``--time-steps N``, the time of a real step by part (:class:`PartTimer`), the last of N,
   and each part's achieved TFLOP/s against the count above.
+- with ``--cuda-history N`` (CUDA), the blocks the caching allocator holds at the step's real
+  peak, by the line that allocated them (``cuda_history.py``): what the dispatcher-level count
+  does not see (cuDNN workspaces, op kernels' temporaries) gets a name.
 
 Parameters, their gradients' first allocation aside, and the inputs are not counted (they are
 allocated before the step). On the CPU the step runs on fake tensors (``FakeTensorMode``: shapes
@@ -31,7 +34,7 @@ autocast. On CUDA it runs for real and ``torch.cuda.max_memory_allocated`` is pr
         --combos efficient:bf16 torch_best:bf16
     # GPU, measured, and the time of a step by part (the last of 3 real steps):
     PYTHONPATH=.:python python bench/probe_memory.py --device cuda --sizes 1920x1080:1 \\
-        --time-steps 3
+        --time-steps 3 --cuda-history 15
 """
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ from torch.utils.flop_counter import flop_registry
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
                          parse_size)
+from cuda_history import AllocatorHistory, by_site, peak_of_trace  # noqa: E402
 from nassd.losses import NASLoss  # noqa: E402
 from nassd.memory_plan import LiveStorages, no_value_checks  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
@@ -291,6 +295,8 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
             torch.cuda.synchronize(device)
             torch.cuda.reset_peak_memory_stats(device)
             base = torch.cuda.memory_allocated(device)
+            if args.cuda_history:
+                history = stack.enter_context(AllocatorHistory(device))
         live = stack.enter_context(LiveTensors(parts, (ref, src, K, T, depth, normal)))
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
@@ -300,6 +306,8 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
         parts.stack[0] = "backward"
         terms["total"].backward()
         parts.remove()
+        if device.type == "cuda":
+            base_peak = torch.cuda.max_memory_allocated(device) - base
     row = dict(setting=setting, size=f"{width}x{height}", batch=batch, dtype=dtype_name,
                fake=fake, saved_mb={k: v / MB for k, v in saved.items()},
                held_mb={k: v / MB for k, v in held.items()},
@@ -315,7 +323,11 @@ def probe(setting: str, dtype_name: str, size, args) -> Dict:
                                 for phase, rows in live.largest_at_peak.items()})
     row["peak_mb"] = max(row["peak_forward_mb"], row["peak_backward_mb"])
     if device.type == "cuda":
-        row["cuda_max_allocated_mb"] = (torch.cuda.max_memory_allocated(device) - base) / MB
+        row["cuda_max_allocated_mb"] = base_peak / MB
+        if args.cuda_history:
+            peak, alive = peak_of_trace(history.trace)
+            row["cuda_history"] = dict(peak_mb=peak / MB, blocks=len(alive),
+                                       sites=by_site(alive, args.cuda_history))
     return row
 
 
@@ -357,6 +369,12 @@ def format_row(row: Dict, largest: int = 0) -> str:
                       for n, part, what in row["largest_at_peak"].get(phase, [])[:largest]]
     if "cuda_max_allocated_mb" in row:
         lines.append(f"  torch.cuda.max_memory_allocated: {row['cuda_max_allocated_mb']:.0f} MiB")
+    if "cuda_history" in row:
+        history = row["cuda_history"]
+        lines.append(f"  the allocator's history: peak {history['peak_mb']:.0f} MiB, "
+                     f"{history['blocks']} blocks alive then; by the line that allocated them "
+                     "(MiB, blocks):")
+        lines += [f"    {mb:>8.0f} {n:>5}  {where}" for mb, n, where in history["sites"]]
     return "\n".join(lines)
 
 
@@ -377,10 +395,16 @@ def main(argv=None) -> List[Dict]:
     parser.add_argument("--time-steps", type=int, default=0, metavar="N",
                         help="also run N real steps on --device and give the last one's time by "
                              "part (CUDA events; on the CPU the clock, at sizes that fit)")
+    parser.add_argument("--cuda-history", type=int, default=0, metavar="N",
+                        help="on CUDA, replay the allocator's history of the step and list the "
+                             "N largest allocating sites of the blocks alive at its peak "
+                             "(cuDNN workspaces and kernel temporaries included)")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device is available")
+    if args.cuda_history and not args.device.startswith("cuda"):
+        parser.error("--cuda-history needs --device cuda (the CPU run has no allocator history)")
     rows = []
     for size in args.sizes:
         for setting, dtype_name in args.combos:

@@ -8,6 +8,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                 "bench"))
+import cuda_history  # noqa: E402
 import loss_curve  # noqa: E402
 import probe_memory  # noqa: E402
 
@@ -83,3 +84,40 @@ def test_probe_times_each_part_of_real_steps():
         assert forward[part] > 0 and backward[part] > 0, (part, row["ms"])
     # The intervals between marks add up to the timed step, a part of the call.
     assert 0 < sum(forward.values()) + sum(backward.values()) < wall_ms
+
+
+def test_allocator_history_names_what_is_alive_at_its_peak():
+    def frame(path, line):
+        return {"filename": path, "line": line, "name": "f"}
+
+    chunked = [frame("/usr/lib/torch/nn/functional.py", 5),
+               frame("/repo/python/nassd/models/chunked.py", 10)]
+    probe = [frame("/repo/bench/probe_memory.py", 3)]
+
+    def event(action, addr, size, frames=()):
+        return {"action": action, "addr": addr, "size": size, "frames": list(frames)}
+
+    trace = [event("free_requested", 1, 100),           # allocated before the trace began
+             event("free_completed", 9, 7),             # requested before it: counted there
+             event("alloc", 2, 1000, chunked),
+             event("alloc", 3, 500, probe),
+             event("free_requested", 3, 500),
+             event("free_completed", 3, 500),           # the same free: once
+             event("segment_alloc", 4, 1 << 20),        # the cache growing is not allocation
+             event("alloc", 4, 2000, chunked),          # -100 + 1000 + 2000: the peak
+             event("free_requested", 2, 1000),
+             event("free_requested", 4, 2000),
+             event("alloc", 5, 2500, probe)]            # 2400: below it
+    peak, alive = cuda_history.peak_of_trace(trace)
+    assert peak == 2900
+    assert [e["addr"] for e in alive] == [4, 2]
+    assert cuda_history.by_site(alive) == [
+        (3000 / 2 ** 20, 2, "nassd/models/chunked.py:10 (f)")]
+    assert cuda_history.site(trace[3]["frames"]) == "bench/probe_memory.py:3 (f)"
+    assert cuda_history.site([frame("/usr/lib/torch/x.py", 1)]) == "/usr/lib/torch/x.py:1 (f)"
+    assert cuda_history.peak_of_trace(trace[:2]) == (0, [])
+
+
+def test_allocator_history_is_refused_off_cuda():
+    with pytest.raises(SystemExit):
+        probe_memory.main(["--sizes", "64x48:1", "--tiny", "--cuda-history", "5"])
