@@ -37,6 +37,7 @@ from .distributed import choose_device
 from .evaluate import (EvalReport, evaluate_model, format_table, picture_writer, run_model,
                        to_device, write_report)
 from .pictures import add_format_option, save_figure, summary_figure
+from .run_options import add_run_options
 from .train import build_model, train
 from .viz import draw_all
 
@@ -110,9 +111,7 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--pictures", type=int, default=4, help="pictures per data set")
     add_format_option(parser)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
-    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
-                        help="nassd_ext kernels (default) or the pure-torch references")
+    add_run_options(parser, amp=False)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run_demo)
     return parser

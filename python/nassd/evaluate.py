@@ -41,6 +41,7 @@ from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
                       depth_metrics, disparity_metrics, normal_angles, normal_metrics)
 from .pictures import add_format_option, prediction_figure, save_figure
 from .precision import autocast
+from .run_options import add_run_options
 
 REGIONS = {"planar": LABEL_PLANAR, "textureless": LABEL_TEXTURELESS}
 
@@ -246,13 +247,7 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="write the prediction figures of the first N images of each data "
                              "set into OUT_DIR/pictures (default 0)")
     add_format_option(parser)
-    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
-    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
-                        help="nassd_ext kernels (default) or the pure-torch references")
-    parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
-    parser.add_argument("--fast", action="store_true",
-                        help="on a GPU: bf16, channels-last 3D convolutions and torch.compile "
-                             "(eager if compiling fails); prints the time per stage")
+    add_run_options(parser, fast=True)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_evaluate)
     return parser

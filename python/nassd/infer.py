@@ -35,6 +35,7 @@ from .models.inference import FastInference, fast_inference, format_stage_times
 from .pictures import (add_format_option, depth_panel, depth_range, map_figure, normal_panel,
                        probability_panel, save_figure)
 from .ply import write_ply
+from .run_options import add_run_options
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
@@ -143,13 +144,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
                         help="leave points under this confidence out of points.ply")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_infer"), help="output folder")
     add_format_option(parser)
-    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
-    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
-                        help="nassd_ext kernels (default) or the pure-torch references")
-    parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
-    parser.add_argument("--fast", action="store_true",
-                        help="on a GPU: bf16, channels-last 3D convolutions and torch.compile "
-                             "(eager if compiling fails); prints the time per stage")
+    add_run_options(parser, fast=True)
     parser.set_defaults(func=run_infer)
     return parser
 

@@ -30,6 +30,7 @@ import torch
 from tqdm import tqdm
 
 from .config import parse_size
+from .run_options import add_run_options
 
 # The checkpoint used without --checkpoint: none ships yet (a trained model will be pointed to
 # here), so the flag is required for now.
@@ -91,10 +92,7 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                         help="agreement: relative depth difference below this (default 0.01)")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="fuse only pixels of at least this confidence")
-    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
-    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
-                        help="nassd_ext kernels (default) or the pure-torch references")
-    parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+    add_run_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="SfM's random seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run_reconstruct)

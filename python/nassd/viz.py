@@ -34,6 +34,7 @@ from .models import voxel_coordinates
 from .pictures import (PANEL_INCHES, PROBABILITY_CMAP, add_format_option, colormap,
                        inverse_depth_ticks, normal_panel, panel_grid, prediction_figure,
                        probability_panel, save_figure, to_numpy)
+from .run_options import add_run_options
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -255,9 +256,7 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
                         help="U,V pixel for a distribution plot (repeatable)")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_viz"), help="output folder")
     add_format_option(parser)
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
-                        help="nassd_ext kernels (default) or the pure-torch references")
+    add_run_options(parser, amp=False)
     parser.set_defaults(func=run_viz)
     return parser
 
