@@ -77,7 +77,10 @@ def run(device: torch.device, dtype: torch.dtype, warmup: int, iters: int) -> Li
     rows = []
     rows += bench_plane_sweep_volume.run(device, sizes["plane_sweep_volume"], dtype, warmup, iters)
     if device.type == "cuda":
-        # The cost of the deterministic backward: the same planes per pixel take the scatter.
+        # The scatter of the gradient to src through shared memory, against the default above.
+        rows += bench_plane_sweep_volume.run(device, sizes["plane_sweep_volume"], dtype, warmup,
+                                             iters, scatter="tiled", passes=("fwd+bwd",))
+        # Per-pixel depths: a projection per pixel and plane instead of per plane.
         rows += bench_plane_sweep_volume.run(device, [(4, 32, 64, 120, 160)], dtype, warmup, iters,
                                              modes=(("concat", 1),), per_pixel=True)
     rows += bench_depth_normal_consistency.run(device, sizes["depth_normal_consistency"], dtype,

@@ -3,9 +3,9 @@
 Times the forward and the forward + backward (to ref and src) of the kernel and of the pure-torch
 reference (sampling grid + grid_sample) in the same run, on realistic plane-sweep geometry
 (DPSNet planes, plane 0 at infinity, a small camera motion); with ``per_pixel`` the same planes
-as per-pixel hypotheses (B,D,H,W), whose CUDA backward is the non-deterministic scatter with
-atomics (plane depths take the deterministic gather), so the pair of rows is the cost of
-determinism. CPU: median of time.perf_counter over
+as per-pixel hypotheses (B,D,H,W). On CUDA the gradient to src is a scatter with atomics, chosen
+by NASSD_PLANE_SWEEP_SCATTER (``atomic``, the default, or ``tiled``); ``scatter`` sets it for
+the run and names it in the rows' mode, so both are timed in one process. CPU: median of time.perf_counter over
 the iterations after warm-up. CUDA: median of torch.cuda.Event timings after warm-up, and the peak
 memory allocated above the inputs.
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -56,16 +56,36 @@ def make_inputs(size: Sequence[int], device, dtype, seed: int = 0, mindepth: flo
 
 def run(device="cpu", sizes: Sequence[Sequence[int]] = DEFAULT_SIZES, dtype=torch.float32,
         warmup: int = 2, iters: int = 5,
-        modes: Sequence[Tuple[str, int]] = DEFAULT_MODES, per_pixel: bool = False) -> List[Dict]:
+        modes: Sequence[Tuple[str, int]] = DEFAULT_MODES, per_pixel: bool = False,
+        scatter: Optional[str] = None, passes: Sequence[str] = ("fwd", "fwd+bwd")) -> List[Dict]:
     """Time kernel and reference; one row per (size, mode, pass), in the format of
-    :func:`_timing.measure` plus ``mode`` (with "(per-pixel depths)" for per_pixel).
-    ratio = reference / kernel."""
-    device = torch.device(device)
+    :func:`_timing.measure` plus ``mode`` (with "(per-pixel depths)" for per_pixel and
+    "(scatter=...)" for scatter). ratio = reference / kernel."""
+    if scatter is None:
+        return _run(torch.device(device), sizes, dtype, warmup, iters, modes, per_pixel, passes)
+    before = os.environ.get(_SCATTER)
+    os.environ[_SCATTER] = scatter
+    try:
+        rows = _run(torch.device(device), sizes, dtype, warmup, iters, modes, per_pixel, passes)
+    finally:
+        if before is None:
+            del os.environ[_SCATTER]
+        else:
+            os.environ[_SCATTER] = before
+    for row in rows:
+        row["mode"] += f"(scatter={scatter})"
+    return rows
+
+
+_SCATTER = "NASSD_PLANE_SWEEP_SCATTER"
+
+
+def _run(device, sizes, dtype, warmup, iters, modes, per_pixel, passes) -> List[Dict]:
     rows = []
     for size in sizes:
         ref, src, K_ref, K_src, T, depths = make_inputs(size, device, dtype, per_pixel=per_pixel)
         for mode, groups in modes:
-            for pass_name in ("fwd", "fwd+bwd"):
+            for pass_name in passes:
                 backward = pass_name == "fwd+bwd"
                 r = ref.detach().requires_grad_(backward)
                 s = src.detach().requires_grad_(backward)

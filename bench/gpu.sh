@@ -8,7 +8,8 @@
 #   summary.txt    each step's exit status and seconds (also printed last)
 # Switches (environment): GPU_TESTS=0 skips the tests, GPU_BENCH=0 the benchmark, GPU_SANITIZER=1
 # adds compute-sanitizer over the CUDA op tests: memcheck over every op's tests, then racecheck over
-# the tests of the kernels that use shared memory (the consistency loss's block reductions).
+# the tests of the kernels that use shared memory (the consistency loss's block reductions, the
+# tiled plane-sweep scatter).
 # SANITIZER_K / RACECHECK_K replace their pytest -k expressions (default: the CUDA cases without
 # gradcheck, opcheck and torch.compile, which re-run the same kernels many times); PYTEST_ARGS
 # replaces "-q -x"; BENCH_ARGS are added to bench_ops.py; *_TIMEOUT (seconds) bound the steps so
@@ -84,9 +85,9 @@ fi
 
 if [ "${GPU_SANITIZER:-0}" = 1 ]; then
   SAN=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
-  OP_TESTS=$(ls tests/test_plane_sweep_volume*.py tests/test_normalized_slice_sum*.py tests/test_soft_argmin_depth*.py \
+  OP_TESTS=$(ls tests/test_plane_sweep_scatter.py tests/test_plane_sweep_volume*.py tests/test_normalized_slice_sum*.py tests/test_soft_argmin_depth*.py \
     tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
-  SHARED_MEMORY_TESTS=$(ls tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
+  SHARED_MEMORY_TESTS=$(ls tests/test_plane_sweep_scatter.py tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
   SAN_K_DEFAULT="cuda and not gradcheck and not opcheck and not compile"
   if [ -n "$SAN" ] && [ -n "$OP_TESTS" ]; then
     # Without the caching allocator every tensor is its own allocation, so memcheck sees accesses

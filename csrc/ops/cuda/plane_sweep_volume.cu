@@ -10,7 +10,8 @@
 // rows allow.
 // Backward: the gradient to ref is a per-thread reduction over the planes (no atomics). The
 // gradient to src is by default a bilinear scatter with float atomics into an opmath buffer (the
-// faster of the two forms measured). Under torch.use_deterministic_algorithms(True), plane depths
+// faster of the two forms measured); NASSD_PLANE_SWEEP_SCATTER=tiled sums a block's terms in
+// shared memory first (src_grad_tiled_kernel), to be measured against it. Under torch.use_deterministic_algorithms(True), plane depths
 // (B,D) take a gather instead: one thread per source pixel and group of kGatherChannels channels
 // walks the planes, maps the 2x2-pixel square of source positions whose taps include its pixel
 // back through the inverse homography of the plane, and re-projects the reference pixels in that
@@ -25,7 +26,10 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <climits>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <tuple>
 
@@ -68,35 +72,57 @@ __device__ __forceinline__ Taps<acc_t> no_taps() {
   return t;
 }
 
-// Where reference pixel (u,v) at inverse depth w lands in the (Hs,Ws) source image, as bilinear
-// taps. P is one row of plane_sweep_projection: M (row-major 3x3), then m. Depths outside (0, inf]
-// (w < 0 or w = -0: behind the reference camera; NaN), points at or behind the source camera
-// (q2 = w z_src <= 0) and samples whose four taps all lie outside read zero. The bounds are
-// tested in floating point before any conversion to int, so huge, infinite and NaN coordinates
-// (points near the source camera plane, depth 0) are safe: every comparison with NaN fails.
+// Where reference pixel (u,v) at inverse depth w lands in the (Hs,Ws) source image: the cell
+// (x0, y0) of its bilinear taps, in [-1, Ws-1] x [-1, Hs-1], and the fractions (ax, ay). P is one
+// row of plane_sweep_projection: M (row-major 3x3), then m. Depths outside (0, inf] (w < 0 or
+// w = -0: behind the reference camera; NaN), points at or behind the source camera
+// (q2 = w z_src <= 0) and samples whose four taps all lie outside are not valid: they read zero.
+// The bounds are tested in floating point before any conversion to int, so huge, infinite and NaN
+// coordinates (points near the source camera plane, depth 0) are safe: every comparison with NaN
+// fails.
 template <typename acc_t>
-__device__ __forceinline__ Taps<acc_t> project(const acc_t* __restrict__ P, acc_t u, acc_t v,
-                                               acc_t w, int Hs, int Ws) {
+struct Cell {
+  bool valid;
+  int x0, y0;
+  acc_t ax, ay;
+};
+
+template <typename acc_t>
+__device__ __forceinline__ Cell<acc_t> project_cell(const acc_t* __restrict__ P, acc_t u, acc_t v,
+                                                    acc_t w, int Hs, int Ws) {
+  Cell<acc_t> cell{false, 0, 0, acc_t(0), acc_t(0)};
   const acc_t q0 = P[0] * u + P[1] * v + P[2] + w * P[9];
   const acc_t q1 = P[3] * u + P[4] * v + P[5] + w * P[10];
   const acc_t q2 = P[6] * u + P[7] * v + P[8] + w * P[11];
-  if (!(w >= acc_t(0)) || signbit(w) || !(q2 > acc_t(0))) return no_taps<acc_t>();
+  if (!(w >= acc_t(0)) || signbit(w) || !(q2 > acc_t(0))) return cell;
   const acc_t x = q0 / q2, y = q1 / q2;
-  if (!(x > acc_t(-1) && x < acc_t(Ws) && y > acc_t(-1) && y < acc_t(Hs))) return no_taps<acc_t>();
+  if (!(x > acc_t(-1) && x < acc_t(Ws) && y > acc_t(-1) && y < acc_t(Hs))) return cell;
   const acc_t xf = ::floor(x), yf = ::floor(y);
-  const int x0 = static_cast<int>(xf), y0 = static_cast<int>(yf);  // in [-1, Ws-1] x [-1, Hs-1]
-  const acc_t ax = x - xf, ay = y - yf;
-  const bool left = x0 >= 0, right = x0 + 1 < Ws, top = y0 >= 0, bottom = y0 + 1 < Hs;
-  const int o = y0 * Ws + x0;
+  cell.valid = true;
+  cell.x0 = static_cast<int>(xf);
+  cell.y0 = static_cast<int>(yf);
+  cell.ax = x - xf;
+  cell.ay = y - yf;
+  return cell;
+}
+
+// The same sample as bilinear taps: offsets into a source channel plane (-1 outside the image).
+template <typename acc_t>
+__device__ __forceinline__ Taps<acc_t> project(const acc_t* __restrict__ P, acc_t u, acc_t v,
+                                               acc_t w, int Hs, int Ws) {
+  const Cell<acc_t> c = project_cell(P, u, v, w, Hs, Ws);
+  if (!c.valid) return no_taps<acc_t>();
+  const bool left = c.x0 >= 0, right = c.x0 + 1 < Ws, top = c.y0 >= 0, bottom = c.y0 + 1 < Hs;
+  const int o = c.y0 * Ws + c.x0;
   Taps<acc_t> t;
   t.offset[0] = top && left ? o : -1;
   t.offset[1] = top && right ? o + 1 : -1;
   t.offset[2] = bottom && left ? o + Ws : -1;
   t.offset[3] = bottom && right ? o + Ws + 1 : -1;
-  t.weight[0] = (acc_t(1) - ax) * (acc_t(1) - ay);
-  t.weight[1] = ax * (acc_t(1) - ay);
-  t.weight[2] = (acc_t(1) - ax) * ay;
-  t.weight[3] = ax * ay;
+  t.weight[0] = (acc_t(1) - c.ax) * (acc_t(1) - c.ay);
+  t.weight[1] = c.ax * (acc_t(1) - c.ay);
+  t.weight[2] = (acc_t(1) - c.ax) * c.ay;
+  t.weight[3] = c.ax * c.ay;
   return t;
 }
 
@@ -471,6 +497,150 @@ __global__ void __launch_bounds__(kThreads, kMinBlocks<acc_t, kMode>)
   }
 }
 
+// Gradient to src, the scatter through shared memory (NASSD_PLANE_SWEEP_SCATTER=tiled). A block
+// takes a kTileW x kTileH tile of reference pixels and kTilePlanes consecutive planes. Their
+// samples fall in a small box of source cells (the tile's image, widened by the parallax over
+// the planes); the block finds that box, accumulates the bilinear terms of kTileChannels
+// channels into it with shared-memory atomics, and adds each non-zero cell to grad_src with one
+// global atomic: a global atomic per touched source pixel and channel instead of four per sample.
+// A block whose box exceeds the shared buffer adds its terms to grad_src directly, as
+// src_grad_scatter_kernel does. The terms are the scatter's: the same sum in another order.
+constexpr int kTileW = 32;
+constexpr int kTileH = kThreads / kTileW;
+constexpr int kTilePlanes = 16;
+constexpr int kTileChannels = 4;
+constexpr int kTileBytes = 40 * 1024;  // dynamic shared memory per block (5 blocks per H100 SM)
+
+template <typename scalar_t, typename acc_t, int kMode>
+__global__ void __launch_bounds__(kThreads)
+    src_grad_tiled_kernel(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ ref,
+                          Cameras<acc_t> cam, const acc_t* __restrict__ depths,
+                          acc_t* __restrict__ grad_src, Shape s, int64_t tiles_x, int64_t tiles_y) {
+  extern __shared__ __align__(16) unsigned char tile_bytes[];
+  acc_t* tile = reinterpret_cast<acc_t*>(tile_bytes);
+  constexpr int64_t kCapacity = kTileBytes / (kTileChannels * sizeof(acc_t));  // cells per channel
+  __shared__ int box[4];  // lowest x0, highest x0, lowest y0, highest y0 of the valid samples
+  const int64_t HW = s.H * s.W, HWs = int64_t{s.Hs} * s.Ws;
+  const int64_t groups = (s.D + kTilePlanes - 1) / kTilePlanes;
+  const int64_t tiles = tiles_x * tiles_y;
+  const int64_t items = s.B * tiles * groups;
+  const int64_t grad_channels = kMode == kConcat ? 2 * s.C : kMode == kWarp ? s.C : s.groups;
+  const int64_t cpg = kMode == kCorrelation ? s.C / s.groups : 1;
+  const int64_t tu = threadIdx.x % kTileW, tv = threadIdx.x / kTileW;
+  for (int64_t item = blockIdx.x; item < items; item += gridDim.x) {
+    // Tiles vary fastest: blocks running at once add into different parts of the source.
+    const int64_t t = item % tiles, group = (item / tiles) % groups, b = item / (groups * tiles);
+    const int64_t d0 = group * kTilePlanes;
+    const int planes = static_cast<int>(s.D - d0 < kTilePlanes ? s.D - d0 : kTilePlanes);
+    const int64_t u = (t % tiles_x) * kTileW + tu, v = (t / tiles_x) * kTileH + tv;
+    const bool inside = u < s.W && v < s.H;
+    const int64_t hw = v * s.W + u;
+    const acc_t uf = static_cast<acc_t>(u), vf = static_cast<acc_t>(v);
+    acc_t P[12];
+    projection_of(cam, b, P);
+    const auto cell_of = [&](int k) {
+      return project_cell(P, uf, vf, acc_t(1) / hypothesis(depths, s.per_pixel, b, d0 + k, s.D, hw, HW),
+                          s.Hs, s.Ws);
+    };
+
+    if (threadIdx.x == 0) {
+      box[0] = INT_MAX;
+      box[1] = INT_MIN;
+      box[2] = INT_MAX;
+      box[3] = INT_MIN;
+    }
+    __syncthreads();
+    if (inside) {
+      int x_lo = INT_MAX, x_hi = INT_MIN, y_lo = INT_MAX, y_hi = INT_MIN;
+      for (int k = 0; k < planes; ++k) {
+        const Cell<acc_t> c = cell_of(k);
+        if (!c.valid) continue;
+        x_lo = ::min(x_lo, c.x0);
+        x_hi = ::max(x_hi, c.x0);
+        y_lo = ::min(y_lo, c.y0);
+        y_hi = ::max(y_hi, c.y0);
+      }
+      if (x_lo <= x_hi) {
+        atomicMin(&box[0], x_lo);
+        atomicMax(&box[1], x_hi);
+        atomicMin(&box[2], y_lo);
+        atomicMax(&box[3], y_hi);
+      }
+    }
+    __syncthreads();
+    const int bx = box[0], by = box[2];
+    const bool any = box[0] <= box[1];
+    // The taps of cell (x0, y0) reach x0 + 1 and y0 + 1.
+    const int64_t fw = any ? int64_t{box[1]} - bx + 2 : 0, fh = any ? int64_t{box[3]} - by + 2 : 0;
+    __syncthreads();  // every thread has read box before the next item resets it
+    if (!any) continue;
+    const int64_t cells = fw * fh;
+    const bool shared = cells <= kCapacity;
+
+    for (int64_t c0 = 0; c0 < s.C; c0 += kTileChannels) {
+      const int nc = static_cast<int>(s.C - c0 < kTileChannels ? s.C - c0 : kTileChannels);
+      acc_t r[kTileChannels];  // correlation: ref[b, c] / (C/G), the factor of its gradient
+#pragma unroll
+      for (int j = 0; j < kTileChannels; ++j) {
+        r[j] = kMode == kCorrelation && inside && j < nc
+                   ? static_cast<acc_t>(ref[(b * s.C + c0 + j) * HW + hw]) / static_cast<acc_t>(cpg)
+                   : acc_t(0);
+      }
+      if (shared) {
+        for (int64_t i = threadIdx.x; i < cells * nc; i += blockDim.x) tile[i] = acc_t(0);
+        __syncthreads();
+      }
+      if (inside) {
+        for (int k = 0; k < planes; ++k) {
+          const Cell<acc_t> c = cell_of(k);
+          if (!c.valid) continue;
+          const acc_t w00 = (acc_t(1) - c.ax) * (acc_t(1) - c.ay), w01 = c.ax * (acc_t(1) - c.ay);
+          const acc_t w10 = (acc_t(1) - c.ax) * c.ay, w11 = c.ax * c.ay;
+          const scalar_t* grad_d = grad + (b * grad_channels * s.D + d0 + k) * HW + hw;
+#pragma unroll
+          for (int j = 0; j < kTileChannels; ++j) {
+            if (j >= nc) break;
+            const int64_t ch = c0 + j;
+            const acc_t g = kMode == kCorrelation
+                                ? static_cast<acc_t>(grad_d[(ch / cpg) * s.D * HW]) * r[j]
+                                : static_cast<acc_t>(grad_d[(kMode == kConcat ? s.C + ch : ch) * s.D * HW]);
+            if (shared) {
+              acc_t* taps = tile + j * cells + (c.y0 - by) * fw + (c.x0 - bx);
+              atomicAdd(taps, w00 * g);
+              atomicAdd(taps + 1, w01 * g);
+              atomicAdd(taps + fw, w10 * g);
+              atomicAdd(taps + fw + 1, w11 * g);
+            } else {
+              acc_t* plane = grad_src + (b * s.C + ch) * HWs;
+              const int64_t o = int64_t{c.y0} * s.Ws + c.x0;
+              const bool left = c.x0 >= 0, right = c.x0 + 1 < s.Ws;
+              const bool top = c.y0 >= 0, bottom = c.y0 + 1 < s.Hs;
+              if (top && left) atomicAdd(plane + o, w00 * g);
+              if (top && right) atomicAdd(plane + o + 1, w01 * g);
+              if (bottom && left) atomicAdd(plane + o + s.Ws, w10 * g);
+              if (bottom && right) atomicAdd(plane + o + s.Ws + 1, w11 * g);
+            }
+          }
+        }
+      }
+      if (shared) {
+        __syncthreads();
+        // Cells outside the image hold the taps that zero padding drops; zeros add nothing.
+        for (int64_t i = threadIdx.x; i < cells * nc; i += blockDim.x) {
+          const acc_t value = tile[i];
+          if (value == acc_t(0)) continue;
+          const int64_t j = i / cells, cell = i % cells;
+          const int64_t x = bx + cell % fw, y = by + cell / fw;
+          if (x >= 0 && x < s.Ws && y >= 0 && y < s.Hs) {
+            atomicAdd(grad_src + (b * s.C + c0 + j) * HWs + y * s.Ws + x, value);
+          }
+        }
+        __syncthreads();  // the buffer is zeroed again for the next channels
+      }
+    }
+  }
+}
+
 struct Prepared {
   at::Tensor ref, src, K_ref, K_src, pose, depths;
   Shape shape;
@@ -581,6 +751,17 @@ at::Tensor plane_sweep_volume_cuda(const at::Tensor& ref, const at::Tensor& src,
   return out;
 }
 
+// Which scatter computes the gradient to src (outside the deterministic setting):
+// NASSD_PLANE_SWEEP_SCATTER=atomic (the default: src_grad_scatter_kernel) or tiled
+// (src_grad_tiled_kernel). Read at every call, so a benchmark can time both in one process.
+bool tiled_scatter() {
+  const char* choice = std::getenv("NASSD_PLANE_SWEEP_SCATTER");
+  if (choice == nullptr || *choice == '\0' || std::strcmp(choice, "atomic") == 0) return false;
+  TORCH_CHECK(std::strcmp(choice, "tiled") == 0,
+              "NASSD_PLANE_SWEEP_SCATTER must be 'atomic' or 'tiled', got '", choice, "'");
+  return true;
+}
+
 // The gradient to src: by default the scatter with atomics (measured faster than the gather on an
 // H200: 1.95 vs 3.44 ms forward+backward at 4x32x64x120x160); under
 // torch.use_deterministic_algorithms(True) the gather for plane depths (bitwise repeatable), and
@@ -608,14 +789,25 @@ at::Tensor src_gradient(const Prepared& p, const at::Tensor& grad) {
       "have a deterministic backward)");
   // Atomics need a zero-initialised buffer in opmath; float32 and float64 scatter into the result.
   auto grad_src_acc = at::zeros(p.src.sizes(), p.src.options().dtype(at::toOpMathType(p.src.scalar_type())));
-  const int64_t n = s.B * ((s.D + kPlanes - 1) / kPlanes) * s.H * s.W;
+  const bool tiled = tiled_scatter();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::ScalarType::Half, at::ScalarType::BFloat16, p.ref.scalar_type(),
       "plane_sweep_volume_backward_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
-        src_grad_scatter_kernel<scalar_t, acc_t, kMode><<<blocks_for(n), kThreads, 0, stream>>>(
-            grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
-            p.depths.const_data_ptr<acc_t>(), grad_src_acc.mutable_data_ptr<acc_t>(), s);
+        if (tiled) {
+          const int64_t tiles_x = (s.W + kTileW - 1) / kTileW, tiles_y = (s.H + kTileH - 1) / kTileH;
+          const int64_t items = s.B * tiles_x * tiles_y * ((s.D + kTilePlanes - 1) / kTilePlanes);
+          src_grad_tiled_kernel<scalar_t, acc_t, kMode>
+              <<<blocks_for(items * kThreads), kThreads, kTileBytes, stream>>>(
+                  grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(),
+                  cameras_of<acc_t>(p), p.depths.const_data_ptr<acc_t>(),
+                  grad_src_acc.mutable_data_ptr<acc_t>(), s, tiles_x, tiles_y);
+        } else {
+          const int64_t n = s.B * ((s.D + kPlanes - 1) / kPlanes) * s.H * s.W;
+          src_grad_scatter_kernel<scalar_t, acc_t, kMode><<<blocks_for(n), kThreads, 0, stream>>>(
+              grad.const_data_ptr<scalar_t>(), p.ref.const_data_ptr<scalar_t>(), cameras_of<acc_t>(p),
+              p.depths.const_data_ptr<acc_t>(), grad_src_acc.mutable_data_ptr<acc_t>(), s);
+        }
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
   return grad_src_acc.scalar_type() == p.src.scalar_type() ? grad_src_acc
