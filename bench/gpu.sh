@@ -21,8 +21,38 @@
 # with --cudnn-benchmark --channels-last on the same machine (train2.json), INFER_ARGS bench/bench_infer.py (infer.json),
 # LOSS_ARGS bench/loss_curve.py (its data and runs in build/loss-curve; loss_curve.json and .png
 # into $OUT), PROBE_ARGS bench/probe_memory.py on CUDA (probe.json); unset, the step is skipped.
+# Plans (first argument, or GPU_PLAN): the prepared calls, each inside a 10-minute call; a
+# variable the caller sets wins over its plan's value. Pass NASSD_COMMIT (the commit the rows name).
+#   train     issue 11: the efficient path's CUDA tests, bench_train.py's rows (its default sizes and
+#             settings, one timed step each), the probe by part with the allocator's peak sites
+#   ops       issue 12: the op tests on CUDA (both plane-sweep scatters), bench_ops.py, profile_ops.py
+#   sanitize  memcheck over the op tests, racecheck over the shared-memory kernels' tests
+#   suite     the whole test suite on CUDA
 set -uo pipefail
 cd "$(dirname "$0")/.."
+OP_TEST_FILES="tests/test_plane_sweep_scatter.py tests/test_plane_sweep_volume.py \
+tests/test_plane_sweep_volume_depths.py tests/test_depth_normal_consistency.py \
+tests/test_normalized_slice_sum.py tests/test_soft_argmin_depth.py tests/test_slice_net.py"
+PLAN=${1:-${GPU_PLAN:-}}
+case "$PLAN" in
+  train)
+    : "${GPU_BENCH:=0}" "${BUILD_TIMEOUT:=200}" "${TESTS_TIMEOUT:=100}" "${TRAIN_TIMEOUT:=200}"
+    : "${PROBE_TIMEOUT:=80}" "${TRAIN_ARGS:=--steps 1 --warmup 1 --no-inference}"
+    : "${PYTEST_ARGS:=-q -m cuda -p no:cacheprovider -rf tests/test_lean_layers.py tests/test_lean_stem.py tests/test_lean_sweep.py tests/test_chunked.py tests/test_models_efficient.py}"
+    : "${PROBE_ARGS:=--sizes 1920x1080:1 --combos efficient:bf16 torch_best:bf16 --time-steps 3 --cuda-history 15}" ;;
+  ops)
+    : "${BUILD_TIMEOUT:=200}" "${TESTS_TIMEOUT:=130}" "${BENCH_TIMEOUT:=170}" "${PROFILE_TIMEOUT:=70}"
+    : "${BENCH_ARGS:=--iters 5 --warmup 2}" "${PROFILE_OPS:=1}"
+    : "${PYTEST_ARGS:=-q -m cuda -p no:cacheprovider -rf $OP_TEST_FILES}" ;;
+  sanitize)
+    : "${GPU_TESTS:=0}" "${GPU_BENCH:=0}" "${GPU_SANITIZER:=1}" "${BUILD_TIMEOUT:=200}"
+    : "${SANITIZER_TIMEOUT:=240}" "${RACECHECK_TIMEOUT:=120}" ;;
+  suite)
+    : "${GPU_BENCH:=0}" "${TESTS_TIMEOUT:=360}"
+    : "${PYTEST_ARGS:=-q -m cuda -p no:cacheprovider --continue-on-collection-errors -rf}" ;;
+  "") ;;
+  *) echo "gpu.sh: unknown plan '$PLAN' (train, ops, sanitize, suite)" >&2; exit 2 ;;
+esac
 OUT=${OUT:-$PWD/build/gpu_out}
 mkdir -p "$OUT"
 PY=${PYTHON:-$(command -v python || command -v python3)}
@@ -85,8 +115,8 @@ fi
 
 if [ "${GPU_SANITIZER:-0}" = 1 ]; then
   SAN=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
-  OP_TESTS=$(ls tests/test_plane_sweep_scatter.py tests/test_plane_sweep_volume*.py tests/test_normalized_slice_sum*.py tests/test_soft_argmin_depth*.py \
-    tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
+  # shellcheck disable=SC2086
+  OP_TESTS=$(ls $OP_TEST_FILES 2>/dev/null | tr '\n' ' ')
   SHARED_MEMORY_TESTS=$(ls tests/test_plane_sweep_scatter.py tests/test_depth_normal_consistency*.py 2>/dev/null | tr '\n' ' ')
   SAN_K_DEFAULT="cuda and not gradcheck and not opcheck and not compile"
   if [ -n "$SAN" ] && [ -n "$OP_TESTS" ]; then
@@ -115,6 +145,10 @@ if [ "${GPU_BENCH:-1}" != 0 ]; then
   else
     echo "bench skipped: no bench/bench_ops.py" | tee -a "$SUMMARY"
   fi
+fi
+
+if [ "${PROFILE_OPS:-0}" = 1 ]; then
+  step profile "$OUT/extra.log" "${PROFILE_TIMEOUT:-120}" "$PY" bench/profile_ops.py || true
 fi
 
 # shellcheck disable=SC2086
