@@ -1,7 +1,8 @@
 """Where the time of one op call goes on a GPU: the CUDA kernels it launches, by device time.
 
-    python bench/profile_ops.py   # plane sweep (concat, correlation; plane and per-pixel depths),
-                                  # the consistency loss and the normalised slice sum
+    python bench/profile_ops.py   # plane sweep (concat, correlation; both scatters; plane and
+                                  # per-pixel depths), the consistency loss, the normalised slice
+                                  # sum and the soft-argmin
 
 Prints torch.profiler's table of device time per kernel for forward and forward+backward, so a
 benchmark's wall time can be split into kernel time and launch/host overhead.
@@ -45,7 +46,16 @@ def main() -> None:
             ref, src, K_ref, K_src, T, depths, mode, groups))
         show(f"plane_sweep_volume {mode} fwd+bwd", lambda: torch.autograd.backward(
             nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, mode, groups), grad))
-    # Per-pixel depths: the backward to src is the scatter with atomics (plane depths: the gather).
+    # The tiled scatter of the gradient to src (NASSD_PLANE_SWEEP_SCATTER), against the default.
+    r, s = ref.detach().requires_grad_(), src.detach().requires_grad_()
+    grad = torch.randn_like(nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, "concat"))
+    os.environ["NASSD_PLANE_SWEEP_SCATTER"] = "tiled"
+    try:
+        show("plane_sweep_volume concat fwd+bwd, tiled scatter", lambda: torch.autograd.backward(
+            nassd_ext.plane_sweep_volume(r, s, K_ref, K_src, T, depths, "concat"), grad))
+    finally:
+        del os.environ["NASSD_PLANE_SWEEP_SCATTER"]
+    # Per-pixel depths: a projection per pixel and plane.
     ref, src, K_ref, K_src, T, depths = bench_plane_sweep_volume.make_inputs(
         (4, 32, 64, 120, 160), device, torch.float32, per_pixel=True)
     r, s = ref.detach().requires_grad_(), src.detach().requires_grad_()
@@ -61,6 +71,11 @@ def main() -> None:
     g = torch.randn(4, 3, 480, 640, device=device)
     show("normalized_slice_sum fwd+bwd",
          lambda: torch.autograd.backward(nassd_ext.normalized_slice_sum(x), g))
+    cost = torch.randn(1, 1, 64, 120, 160, device=device, requires_grad=True)
+    planes = (0.5 * 64 / torch.arange(64, dtype=torch.float32)).expand(1, 64).contiguous().to(device)
+    grad_depth = torch.randn(1, 1, 480, 640, device=device)
+    show("soft_argmin_depth fwd+bwd", lambda: torch.autograd.backward(
+        nassd_ext.soft_argmin_depth(cost, planes, 4), grad_depth))
 
 
 if __name__ == "__main__":
