@@ -22,7 +22,9 @@ import bench_plane_sweep_volume  # noqa: E402
 import nassd_ext  # noqa: E402
 
 
-def show(title: str, fn, iters: int = 5) -> None:
+def show(title: str, fn, iters: int = 5, host: bool = False) -> None:
+    """Device time per kernel; with host=True also host time per call (the autograd engine, the
+    dispatcher, launches), for ops whose kernels are shorter than their host path."""
     for _ in range(3):
         fn()
     torch.cuda.synchronize()
@@ -31,7 +33,10 @@ def show(title: str, fn, iters: int = 5) -> None:
             fn()
         torch.cuda.synchronize()
     print(f"== {title} ({iters} calls)")
-    print(prof.key_averages().table(sort_by="self_device_time_total", row_limit=8, max_name_column_width=70))
+    table = prof.key_averages()
+    print(table.table(sort_by="self_device_time_total", row_limit=8, max_name_column_width=70))
+    if host:
+        print(table.table(sort_by="self_cpu_time_total", row_limit=12, max_name_column_width=70))
 
 
 def main() -> None:
@@ -66,16 +71,16 @@ def main() -> None:
                                                                         torch.float32)
     d, n = depth.detach().requires_grad_(), normal.detach().requires_grad_()
     show("depth_normal_consistency fwd+bwd",
-         lambda: nassd_ext.depth_normal_consistency(d, n, K, mask).backward())
+         lambda: nassd_ext.depth_normal_consistency(d, n, K, mask).backward(), host=True)
     x = torch.randn(4, 8, 3, 480, 640, device=device, requires_grad=True)
     g = torch.randn(4, 3, 480, 640, device=device)
     show("normalized_slice_sum fwd+bwd",
-         lambda: torch.autograd.backward(nassd_ext.normalized_slice_sum(x), g))
+         lambda: torch.autograd.backward(nassd_ext.normalized_slice_sum(x), g), host=True)
     cost = torch.randn(1, 1, 64, 120, 160, device=device, requires_grad=True)
     planes = (0.5 * 64 / torch.arange(64, dtype=torch.float32)).expand(1, 64).contiguous().to(device)
     grad_depth = torch.randn(1, 1, 480, 640, device=device)
     show("soft_argmin_depth fwd+bwd", lambda: torch.autograd.backward(
-        nassd_ext.soft_argmin_depth(cost, planes, 4), grad_depth))
+        nassd_ext.soft_argmin_depth(cost, planes, 4), grad_depth), host=True)
 
 
 if __name__ == "__main__":
