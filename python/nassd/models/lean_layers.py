@@ -224,8 +224,15 @@ class _CostHead(torch.autograd.Function):
         c = F.conv3d(x, w1, padding=1)                                     # c
         grad_w2 = weight_grad(grad_out, lambda a, b: norm.halo(c, a, b), w2, step)
 
+        # dL/d relu(BN(c)) = conv_transpose3d(dL/dout, w2) from one channel to C, taken as the
+        # forward convolution it equals (w2's channels swapped, its taps flipped; depth padding
+        # k - 1 - 2 = 0 over the halo): a transposed convolution with one input channel takes
+        # no fast path on the CPU (oneDNN's size rule), and its im2col buffer there is C*27
+        # times the chunk, where the forward convolution's is 27 times the one-channel chunk.
+        w2_flipped = w2.transpose(0, 1).flip(2, 3, 4)
+
         def grad_r(a, b):  # dL/d relu(BN(c)) of planes [a, b), from grad_out's [a-1, b+1)
-            return F.conv_transpose3d(halo(grad_out, a, b), w2, padding=(2, 1, 1))
+            return F.conv3d(halo(grad_out, a, b), w2_flipped, padding=(0, 1, 1))
 
         spans = chunks(c.shape[2], step)
         if norm.batch:
