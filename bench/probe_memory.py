@@ -19,6 +19,8 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
   convolutions inside its kernels: its formula is here (:func:`slice_net_flops`);
 - with ``--time-steps N``, the time of a real step by part (:class:`PartTimer`), the last of N,
   and each part's achieved TFLOP/s against the count above.
+- with ``--cpu-allocations`` (CPU), the CPU allocator's peak over one real step and the ops
+  running at it (``cpu_allocations.py``): the same question on the CPU, at sizes that fit;
 - with ``--cuda-history N`` (CUDA), the blocks the caching allocator holds at the step's real
   peak, by the line that allocated them (``cuda_history.py``): what the dispatcher-level count
   does not see (cuDNN workspaces, op kernels' temporaries) gets a name.
@@ -54,6 +56,7 @@ from torch.utils.flop_counter import flop_registry
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
                          parse_size)
+from cpu_allocations import CpuAllocations  # noqa: E402
 from cuda_history import AllocatorHistory, by_site, peak_of_trace  # noqa: E402
 from nassd.losses import NASLoss  # noqa: E402
 from nassd.memory_plan import LiveStorages, no_value_checks  # noqa: E402
@@ -228,9 +231,8 @@ class PartTimer:
         return {phase: dict(by_part) for phase, by_part in ms.items()}
 
 
-def time_parts(setting: str, dtype_name: str, size, args) -> Dict[str, Dict[str, float]]:
-    """Milliseconds by phase and part of the last of ``args.time_steps`` real steps (forward,
-    losses, backward; no optimizer) of ``setting`` on ``args.device``, the others warming up."""
+def _real_setup(setting: str, size, args):
+    """(model, loss, batch) of ``setting`` at ``size`` on ``args.device``, real tensors."""
     ops, checkpoint, efficient = SETTINGS[setting]
     width, height, batch = size
     device = torch.device(args.device)
@@ -238,8 +240,27 @@ def time_parts(setting: str, dtype_name: str, size, args) -> Dict[str, Dict[str,
     model = MVDNet(num_planes=args.planes, mindepth=0.5, ops=ops, checkpoint=checkpoint,
                    efficient=efficient, **(TINY if args.tiny else {})).to(device).train()
     loss_fn = NASLoss(0.5, args.planes, consistency=True, ops=ops)
-    ref, src, K, T, depth, normal = make_batch(width, height, batch, args.views, device,
-                                               planes=args.planes)
+    return model, loss_fn, make_batch(width, height, batch, args.views, device, planes=args.planes)
+
+
+def cpu_allocations(setting: str, dtype_name: str, size, args) -> Dict:
+    """The CPU allocator's peak over one real step (forward, losses, backward) of ``setting``
+    and the ops running at it (``cpu_allocations.py``): the probe's count plus what C++
+    kernels allocate inside themselves."""
+    model, loss_fn, (ref, src, K, T, depth, normal) = _real_setup(setting, size, args)
+    amp = DTYPES[dtype_name]
+    with CpuAllocations() as allocations:
+        with torch.autocast("cpu", dtype=amp, enabled=amp is not None):
+            terms = loss_fn(model(ref, src, K, T), depth, normal, K)
+        terms["total"].backward()
+    return dict(peak_mb=allocations.peak_bytes / MB, ops_at_peak=allocations.ops_at_peak[:6])
+
+
+def time_parts(setting: str, dtype_name: str, size, args) -> Dict[str, Dict[str, float]]:
+    """Milliseconds by phase and part of the last of ``args.time_steps`` real steps (forward,
+    losses, backward; no optimizer) of ``setting`` on ``args.device``, the others warming up."""
+    device = torch.device(args.device)
+    model, loss_fn, (ref, src, K, T, depth, normal) = _real_setup(setting, size, args)
     amp = DTYPES[dtype_name]
     ms = {}
     for _ in range(args.time_steps):
@@ -367,6 +388,10 @@ def format_row(row: Dict, largest: int = 0) -> str:
             lines.append(f"  largest tensors live at the {phase} peak (MiB, part, the op that made it):")
             lines += [f"    {n:>8.0f}  {part:<12} {what}"
                       for n, part, what in row["largest_at_peak"].get(phase, [])[:largest]]
+    if "cpu_allocations" in row:
+        real = row["cpu_allocations"]
+        lines.append(f"  the CPU allocator over a real step: peak {real['peak_mb']:.0f} MiB, in "
+                     + " < ".join(real["ops_at_peak"]))
     if "cuda_max_allocated_mb" in row:
         lines.append(f"  torch.cuda.max_memory_allocated: {row['cuda_max_allocated_mb']:.0f} MiB")
     if "cuda_history" in row:
@@ -399,17 +424,25 @@ def main(argv=None) -> List[Dict]:
                         help="on CUDA, replay the allocator's history of the step and list the "
                              "N largest allocating sites of the blocks alive at its peak "
                              "(cuDNN workspaces and kernel temporaries included)")
+    parser.add_argument("--cpu-allocations", action="store_true",
+                        help="on the CPU, also run one real step (at a size that fits) and give "
+                             "the CPU allocator's peak and the ops at it (kernels' temporaries "
+                             "included)")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device is available")
     if args.cuda_history and not args.device.startswith("cuda"):
         parser.error("--cuda-history needs --device cuda (the CPU run has no allocator history)")
+    if args.cpu_allocations and args.device != "cpu":
+        parser.error("--cpu-allocations needs --device cpu (on CUDA, --cuda-history)")
     rows = []
     for size in args.sizes:
         for setting, dtype_name in args.combos:
             row = probe(setting, dtype_name, size, args)
             row.update(torch=torch.__version__, planes=args.planes, views=args.views)
+            if args.cpu_allocations:
+                row["cpu_allocations"] = cpu_allocations(setting, dtype_name, size, args)
             if args.time_steps > 0:
                 row["ms"] = time_parts(setting, dtype_name, size, args)
                 if args.device.startswith("cuda"):

@@ -5,9 +5,11 @@ import sys
 import time
 
 import pytest
+import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                 "bench"))
+import cpu_allocations  # noqa: E402
 import cuda_history  # noqa: E402
 import loss_curve  # noqa: E402
 import probe_memory  # noqa: E402
@@ -121,3 +123,34 @@ def test_allocator_history_names_what_is_alive_at_its_peak():
 def test_allocator_history_is_refused_off_cuda():
     with pytest.raises(SystemExit):
         probe_memory.main(["--sizes", "64x48:1", "--tiny", "--cuda-history", "5"])
+
+
+def test_cpu_allocations_replay_finds_the_peak_and_the_ops_at_it():
+    # (time, bytes), out of time order: live 100, 400, 50, 550, 0 -> the peak is at t=4
+    records = [(3, -350), (1, 100), (5, -550), (4, 500), (2, 300)]
+    assert cpu_allocations.allocation_peak(records) == (550, 4)
+    assert cpu_allocations.allocation_peak([]) == (0, None)
+    spans = [("outer", 0, 10), ("inner", 3, 5), ("after", 6, 9)]
+    assert cpu_allocations.spanning(spans, 4) == ["inner", "outer"]
+    assert cpu_allocations.spanning(spans, None) == []
+
+
+def test_cpu_allocations_see_what_a_kernel_allocates_inside():
+    x = torch.randn(1, 1, 6, 40, 40)
+    w = torch.randn(32, 1, 3, 3, 3)
+    with cpu_allocations.CpuAllocations() as allocations:
+        # One input channel, batch 1: ATen's own 3D convolution, whose column buffer (27 taps
+        # per output pixel) the dispatcher never sees, is larger than the output alone.
+        y = torch.nn.functional.conv3d(x, w, padding=1)
+    output = y.numel() * y.element_size()
+    assert allocations.peak_bytes >= output + 27 * x.numel() * x.element_size()
+    assert "aten::conv3d" in allocations.ops_at_peak
+
+
+def test_probe_gives_the_cpu_allocators_peak_of_a_real_step():
+    (row,) = probe_memory.main(["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos",
+                                "torch_best:fp32", "--cpu-allocations"])
+    real = row["cpu_allocations"]
+    assert real["peak_mb"] > 0 and real["ops_at_peak"]
+    with pytest.raises(SystemExit):
+        probe_memory.main(["--device", "cuda", "--sizes", "64x48:1", "--cpu-allocations"])
