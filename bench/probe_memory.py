@@ -56,6 +56,7 @@ from torch.utils.flop_counter import flop_registry
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noqa: E402
                          parse_size)
+from _timing import git_commit  # noqa: E402
 from cpu_allocations import CpuAllocations  # noqa: E402
 from cuda_history import AllocatorHistory, by_site, peak_of_trace  # noqa: E402
 from nassd.losses import NASLoss  # noqa: E402
@@ -453,7 +454,8 @@ def main(argv=None) -> List[Dict]:
         tmp = f"{args.json}.tmp"
         with open(tmp, "w") as f:
             json.dump({"facts": {"torch": torch.__version__, "device": args.device,
-                                 "command": " ".join(sys.argv)}, "rows": rows}, f, indent=1)
+                                 "commit": git_commit(), "command": " ".join(sys.argv)},
+                       "rows": rows}, f, indent=1)
         os.replace(tmp, args.json)
     return rows
 
