@@ -10,7 +10,9 @@ import torch.nn.functional as F
 
 from conftest import noncontiguous
 from model_helpers import randomise_batch_norms
-from nassd.models.chunked import ChunkedBN, halo, input_grad_, weight_grad
+from nassd.models import chunked
+from nassd.models.chunked import (ONEDNN_MIN_NCDH, ChunkedBN, chunk_planes, halo, input_grad_,
+                                   weight_grad)
 
 
 def _rand(g, *shape, device):
@@ -87,3 +89,23 @@ def test_halo_pads_the_faces_with_zero_planes(fresh_seed):
     padded = F.pad(x, (0, 0, 0, 0, 1, 1))
     for a, b in [(0, 1), (0, 4), (1, 3), (3, 4)]:
         torch.testing.assert_close(halo(x, a, b), padded[:, :, a:b + 2], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("shape, dtype, planes, sized_for_onednn", [
+    ((1, 32, 64, 60, 80), torch.float32, 9, True),     # an eighth (8) would fall under oneDNN's size
+    ((1, 32, 64, 32, 40), torch.bfloat16, 19, True),
+    ((1, 32, 64, 60, 80), torch.float64, 8, False),    # no oneDNN kernel for float64: an eighth
+    ((2, 32, 64, 60, 80), torch.float32, 8, False),    # batches of two take oneDNN at any size
+    ((1, 32, 64, 270, 480), torch.float32, 4, False),  # CHUNK_ELEMENTS caps it
+    ((1, 8, 5, 2, 2), torch.float32, 5, False),        # never more than the volume
+])
+def test_chunk_planes_keeps_cpu_chunks_on_onednn(shape, dtype, planes, sized_for_onednn):
+    assert chunk_planes(torch.empty(shape, dtype=dtype)) == planes
+    B, C, _, h, _ = shape
+    if sized_for_onednn:  # the smallest halo over the threshold
+        assert B * C * (planes + 2) * h > ONEDNN_MIN_NCDH >= B * C * (planes + 1) * h
+
+
+def test_chunk_planes_under_a_one_element_cap_is_two(monkeypatch):
+    monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
+    assert chunk_planes(torch.empty(1, 32, 64, 60, 80)) == 2

@@ -24,11 +24,23 @@ CONV_ARGS = dict(bias_sizes=None, stride=[1, 1, 1], padding=[1, 1, 1], dilation=
 HALO_ARGS = dict(CONV_ARGS, padding=[0, 1, 1])
 
 
+# ATen's CPU convolution takes oneDNN for a batch of one only when the input's N*C*D*h exceeds
+# this; below it, im2col kernels run with a 27C-row column buffer, about 5x slower per voxel
+# for 32 channels at 60x80 (forward, input and weight gradient alike). On the CPU a chunk's
+# halo (planes + 2) is made at least that large, within CHUNK_ELEMENTS.
+ONEDNN_MIN_NCDH = 20480
+ONEDNN_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
+
 def chunk_planes(x: torch.Tensor) -> int:
-    """Planes per chunk of a (B,C,D,h,w) volume (CHUNK_ELEMENTS, CHUNKS_AT_LEAST), at least 2."""
-    per_plane = max(1, x.shape[0] * x.shape[1] * x.shape[3] * x.shape[4])
-    elements = min(CHUNK_ELEMENTS, per_plane * x.shape[2] // CHUNKS_AT_LEAST)
-    return max(2, min(x.shape[2], elements // per_plane))
+    """Planes per chunk of a (B,C,D,h,w) volume (CHUNK_ELEMENTS, CHUNKS_AT_LEAST, and on the CPU
+    ONEDNN_MIN_NCDH), at least 2."""
+    B, C, D, h, w = x.shape
+    per_plane = max(1, B * C * h * w)
+    elements = per_plane * D // CHUNKS_AT_LEAST
+    if x.device.type == "cpu" and x.dtype in ONEDNN_DTYPES and B == 1:
+        elements = max(elements, (ONEDNN_MIN_NCDH // max(1, C * h) - 1) * per_plane)
+    return max(2, min(D, min(CHUNK_ELEMENTS, elements) // per_plane))
 
 
 def chunks(planes: int, step: int) -> List[Tuple[int, int]]:
