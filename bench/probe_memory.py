@@ -11,7 +11,8 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
   (saved tensors, checkpoint inputs and outputs alike): what the backward starts with;
 - the peak of live tensor bytes over the step (a ``TorchDispatchMode`` following every storage
   the step allocates, through weak references), in forward and in backward, with the part
-  running at each peak;
+  running at each peak. The fused ``slice_net``'s chunks, made and freed inside the op, count
+  on top of what is live after it (``nassd.memory_plan.op_working_set``);
 - the floating-point operations of the step by part and phase (``torch.utils.flop_counter``'s
   formulas: convolutions, their backwards, matrix products; 2 per multiply-add), recomputations
   included: the arithmetic a card has to do, against which a measured step time is read. The
@@ -177,10 +178,14 @@ class LiveTensors(LiveStorages):
         return self.parts.now, f"{func.__name__} {tuple(tensor.shape)} {str(tensor.dtype)[6:]}"
 
     def on_peak(self) -> None:
-        self.peaks[self.phase] = (self.bytes, self.parts.now)
+        working, op = self.transient  # the fused slice_net's chunks, inside the op
+        self.peaks[self.phase] = (self.bytes + working, self.parts.now)
         self.at_peak[self.phase] = self._by_part()
-        self.largest_at_peak[self.phase] = sorted(
-            ((n, part, what) for _, n, (part, what) in self.live.values()), reverse=True)[:12]
+        largest = [(n, part, what) for _, n, (part, what) in self.live.values()]
+        if working:
+            self.at_peak[self.phase][self.parts.now] += working
+            largest.append((working, self.parts.now, f"{op} working set (inside the op)"))
+        self.largest_at_peak[self.phase] = sorted(largest, reverse=True)[:12]
 
     def held_by_part(self) -> Dict[str, int]:
         self.update()

@@ -1,9 +1,11 @@
 """nassd.memory_plan: the traced peak of live tensors, and the checkpointing choice from it."""
 import torch
 
+import nassd_ext
 from cli_helpers import tiny_config
+from nassd import memory_plan
 from nassd.memory_plan import (MARGIN, PER_PARAMETER, RESERVE, LiveStorages, plan_checkpointing,
-                               traced_step_peak)
+                               slice_net_working_set, traced_step_peak)
 from nassd.models import NASModel
 
 
@@ -97,3 +99,43 @@ def test_trainer_plans_on_cuda_only_and_traces_the_samples_own_size(tmp_path, mo
     assert train_module._Trainer._checkpointing(trainer) is None
     trainer.device, trainer.config = torch.device("cpu"), tiny_config(tmp_path, tmp_path)
     assert train_module._Trainer._checkpointing(trainer) is None and len(asked) == 2
+
+
+def _slice_net_inputs(seed, B=1, C=5, S=7, H=6, W=9, widths=(8, 12, 3), shared=2):
+    g = torch.Generator().manual_seed(seed)
+    weights, cin = [], C + shared
+    for c in widths:
+        weights.append(torch.randn(c, cin, 3, 3, generator=g))
+        cin = c
+    volume = torch.randn(B, C, S, H, W, generator=g)
+    shared_map = torch.randn(B, shared, H, W, generator=g) if shared else None
+    return volume, weights, shared_map
+
+
+def test_slice_net_working_set_by_the_layers_equation(fresh_seed):
+    volume, weights, shared = _slice_net_inputs(fresh_seed)
+    unit = 1 * 3 * 6 * 9 * 4                      # a chunk of 3 slices, one float32 channel
+    # c = (7, 8, 12, 3): forward max(2*7, 7+16, 8+24, 12+6) = 32; backward, layer 1:
+    # 7+8+12 + 2*12 + 8 = 59 (layer 0: 7+8 + 16 + 7 = 38, layer 2: 30 + 6 + 12 = 48).
+    assert slice_net_working_set(volume, weights, shared, 3, backward=False) == 32 * unit
+    assert slice_net_working_set(volume, weights, shared, 3, backward=True) == 59 * unit
+    # a chunk larger than the volume is the volume's S slices
+    assert slice_net_working_set(volume, weights, None, 50, backward=False) == (
+        slice_net_working_set(volume, weights, None, 7, backward=False))
+
+
+def test_live_storages_count_the_fused_slice_net_working_set(fresh_seed, monkeypatch):
+    def peak():
+        volume, weights, shared = _slice_net_inputs(fresh_seed)
+        volume.requires_grad_(True)
+        live = LiveStorages(existing=[volume, shared, *weights])
+        with live:
+            out = nassd_ext.slice_net(volume, weights, [1, 2, 1], shared=shared, chunk=3)
+            out.sum().backward()
+        return live.peak, slice_net_working_set(volume, weights, shared, 3, backward=True)
+
+    counted, working = peak()
+    # the backward's working set comes on top of at least the volume's gradient, live with it
+    assert counted >= working + 1 * 5 * 7 * 6 * 9 * 4
+    monkeypatch.setattr(memory_plan, "op_working_set", lambda *args: 0)
+    assert peak()[0] <= counted - working

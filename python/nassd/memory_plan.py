@@ -29,6 +29,39 @@ GiB = 2.0 ** 30
 MARGIN, PER_PARAMETER, RESERVE = 1.3, 16, 2 * GiB
 
 
+def slice_net_working_set(volume, weights, shared, chunk: int, backward: bool) -> int:
+    """Bytes of the tensors ``nassd::slice_net`` (or its backward) makes and frees inside itself,
+    for one chunk of k slices folded into the batch (``csrc/ops/slice_net.cpp``).
+
+    With channels c_0 = Cs + C (the chunk's input) and c_1..c_L (the layers' outputs), in units
+    of one k-slice chunk of one channel (B k H W elements):
+      forward, layer i:   c_i (its input) + 2 c_{i+1} (the convolution and the LeakyReLU)
+      backward, layer i:  c_0 + ... + c_{i+1} (the recomputed inputs still needed)
+                          + 2 c_{i+1} (the output gradient, through the LeakyReLU) + c_i (input's)
+    The chunk's input is made by a copy (and a concatenation with ``shared``: 2 c_0).
+    Convolution kernels' own buffers (im2col, cuDNN workspaces) are not counted.
+    """
+    B, C, S, H, W = volume.shape
+    unit = B * min(int(chunk), S) * H * W * volume.element_size()
+    c = [C + (int(shared.shape[1]) if shared is not None else 0)] + [int(w.shape[0]) for w in weights]
+    most = c[0] * (2 if shared is not None else 1)
+    for i in range(len(c) - 1):
+        step = sum(c[:i + 2]) + 2 * c[i + 1] + c[i] if backward else c[i] + 2 * c[i + 1]
+        most = max(most, step)
+    return most * unit
+
+
+def op_working_set(func, args, kwargs) -> int:
+    """Bytes an op allocates and frees inside its kernel that a dispatch mode never sees: the
+    fused ``slice_net``'s chunks (its other arguments as in its schema); 0 for other ops."""
+    name = getattr(func, "_schema", None) and func._schema.name
+    if name not in ("nassd::slice_net", "nassd::_slice_net_backward"):
+        return 0
+    backward = name == "nassd::_slice_net_backward"
+    volume, weights, _, shared, _, _, chunk = args[1:8] if backward else args[:7]
+    return slice_net_working_set(volume, weights, shared, chunk, backward)
+
+
 class LiveStorages(TorchDispatchMode):
     """Bytes of the storages the ops make while active that are still alive, and their peak.
 
@@ -36,13 +69,15 @@ class LiveStorages(TorchDispatchMode):
     it: a weak reference to the storage itself tells, whatever holds it. ``tag`` labels a new
     storage (None here); ``on_peak`` runs whenever the live bytes reach a new peak. The storages
     of ``existing`` (tensors made before, e.g. a step's inputs) are never counted, their views
-    included.
+    included. An op's own working set (:func:`op_working_set`) counts toward the peak on top of
+    what is live after it, as ``transient`` (its bytes and op) while that peak is recorded.
     """
 
     def __init__(self, existing: Sequence[torch.Tensor] = ()):
         super().__init__()
         self.live: Dict[int, tuple] = {}   # storage id -> (weak reference, bytes, tag)
         self.bytes = self.peak = 0
+        self.transient = (0, "")  # working set of the op at the peak being recorded
         self.existing = {t.untyped_storage()._cdata for t in existing}
 
     def tag(self, func, tensor: torch.Tensor):
@@ -65,18 +100,22 @@ class LiveStorages(TorchDispatchMode):
         # self.bytes counts storages that may have died since the last scan: an upper bound of
         # the live bytes, so only when it passes the peak can there be a new one (a scan per op
         # would make the trace quadratic in the number of live storages).
-        if self.bytes > self.peak:
-            self.update()
+        working = op_working_set(func, args, kwargs or {})
+        if self.bytes + working > self.peak:
+            self.update(working, func.__name__ if working else "")
         return out
 
-    def update(self) -> None:
-        """Drops the dead storages and counts the live bytes exactly."""
+    def update(self, working: int = 0, op: str = "") -> None:
+        """Drops the dead storages and counts the live bytes exactly; a new peak includes the
+        ``working`` bytes of ``op`` that has just run."""
         for key in [k for k, (ref, *_) in self.live.items() if ref.expired()]:
             del self.live[key]
         self.bytes = sum(n for _, n, _ in self.live.values())
-        if self.bytes > self.peak:
-            self.peak = self.bytes
+        if self.bytes + working > self.peak:
+            self.peak = self.bytes + working
+            self.transient = (working, op)
             self.on_peak()
+            self.transient = (0, "")
 
 
 @contextlib.contextmanager
