@@ -12,7 +12,7 @@ from conftest import noncontiguous
 from model_helpers import randomise_batch_norms
 from nassd.models import chunked
 from nassd.models.chunked import (ONEDNN_MIN_NCDH, ChunkedBN, chunk_planes, halo, input_grad_,
-                                   weight_grad)
+                                   pool_chunk_planes, weight_grad)
 
 
 def _rand(g, *shape, device):
@@ -109,3 +109,19 @@ def test_chunk_planes_keeps_cpu_chunks_on_onednn(shape, dtype, planes, sized_for
 def test_chunk_planes_under_a_one_element_cap_is_two(monkeypatch):
     monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
     assert chunk_planes(torch.empty(1, 32, 64, 60, 80)) == 2
+
+
+@pytest.mark.parametrize("shape, dtype, step, planes", [
+    ((1, 32, 64, 60, 80), torch.float32, 9, 6),      # 12 input planes: 32*12*60 > 20480 >= 32*11*60
+    ((1, 32, 64, 60, 80), torch.float64, 8, 4),      # half the step, as many input planes
+    ((1, 32, 64, 270, 480), torch.bfloat16, 4, 2),   # oneDNN's size reached by 2 planes already
+    ((1, 4, 7, 3, 3), torch.float32, 2, 3),          # never more than the output planes
+    ((1, 4, 7, 3, 3), torch.float64, 1, 1),          # at least one
+])
+def test_pool_chunk_planes_reads_enough_input_planes(shape, dtype, step, planes):
+    assert pool_chunk_planes(torch.empty(shape, dtype=dtype), step) == planes
+
+
+def test_pool_chunk_planes_under_a_one_element_cap_is_half_the_step(monkeypatch):
+    monkeypatch.setattr(chunked, "CHUNK_ELEMENTS", 1)
+    assert pool_chunk_planes(torch.empty(1, 32, 64, 60, 80), 2) == 1

@@ -32,15 +32,31 @@ ONEDNN_MIN_NCDH = 20480
 ONEDNN_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 
+def onednn_planes(x: torch.Tensor) -> int:
+    """Fewest planes a chunk of x (B,C,D,h,w) needs as a CPU convolution's input for oneDNN
+    (N*C*D*h > ONEDNN_MIN_NCDH); 0 where that rule does not apply (GPU, float64, B > 1)."""
+    B, C, _, h, _ = x.shape
+    if x.device.type != "cpu" or x.dtype not in ONEDNN_DTYPES or B != 1:
+        return 0
+    return ONEDNN_MIN_NCDH // max(1, C * h) + 1
+
+
 def chunk_planes(x: torch.Tensor) -> int:
     """Planes per chunk of a (B,C,D,h,w) volume (CHUNK_ELEMENTS, CHUNKS_AT_LEAST, and on the CPU
-    ONEDNN_MIN_NCDH), at least 2."""
+    :func:`onednn_planes` with the halo), at least 2."""
     B, C, D, h, w = x.shape
     per_plane = max(1, B * C * h * w)
-    elements = per_plane * D // CHUNKS_AT_LEAST
-    if x.device.type == "cpu" and x.dtype in ONEDNN_DTYPES and B == 1:
-        elements = max(elements, (ONEDNN_MIN_NCDH // max(1, C * h) - 1) * per_plane)
+    elements = max(per_plane * D // CHUNKS_AT_LEAST, (onednn_planes(x) - 2) * per_plane)
     return max(2, min(D, min(CHUNK_ELEMENTS, elements) // per_plane))
+
+
+def pool_chunk_planes(y: torch.Tensor, step: int) -> int:
+    """Output planes per chunk of a depth-halving convolution (kernel 2, stride 2 along depth) of
+    y: half the ``step`` of y's own chunks (as many input planes), and on the CPU enough input
+    planes for oneDNN (:func:`onednn_planes`) within CHUNK_ELEMENTS."""
+    B, C, D, h, w = y.shape
+    cap = min(max(1, D // 2), max(1, CHUNK_ELEMENTS // max(1, 2 * B * C * h * w)))
+    return max(1, step // 2, min(-(-onednn_planes(y) // 2), cap))
 
 
 def chunks(planes: int, step: int) -> List[Tuple[int, int]]:

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from .chunked import (CONV_ARGS, ChunkedBN, accumulate, chunk_planes, chunks, input_grad_,
-                      pad_planes, weight_grad)
+                      pad_planes, pool_chunk_planes, weight_grad)
 from .lean_layers import _batch_norm
 from .split_conv import coordinate_conv3d, split_conv3d
 
@@ -100,6 +100,9 @@ class _Stem:
     def step(self, x: torch.Tensor) -> int:
         return self.planes or chunk_planes(x)
 
+    def pool_step(self, y: torch.Tensor, step: int) -> int:
+        return max(1, step // 2) if self.planes else pool_chunk_planes(y, step)
+
 
 def _first_layer(w1, parts, rx, ry, wd):
     y = split_conv3d(w1[:, 3:], parts)
@@ -146,7 +149,7 @@ class _StemFunction(torch.autograd.Function):
         for a, b in chunks(y1.shape[2], step):
             y2[:, :, a:b] = F.conv3d(norm1.halo(y1, a, b), w2, padding=(0, 1, 1))
         # 2. The pool layer over relu(BN2(y2)) per chunk; dL/dy2 replaces y2.
-        grad_wp = _pool_backward(y2, norm2, wp, grad_p, normp, max(1, step // 2))
+        grad_wp = _pool_backward(y2, norm2, wp, grad_p, normp, stem.pool_step(y2, step))
         g = y2
         del y2
         # 3. wc0: g becomes dL/dz1 (conv2's input gradient, in place; its weight gradient from
