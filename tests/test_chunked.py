@@ -92,8 +92,9 @@ def test_halo_pads_the_faces_with_zero_planes(fresh_seed):
 
 
 @pytest.mark.parametrize("shape, dtype, planes, sized_for_onednn", [
-    ((1, 32, 64, 60, 80), torch.float32, 9, True),     # an eighth (8) would fall under oneDNN's size
-    ((1, 32, 64, 32, 40), torch.bfloat16, 19, True),
+    # an eighth (8) would fall under oneDNN's size; 9 and 10 leave a last chunk under it
+    ((1, 32, 64, 60, 80), torch.float32, 11, True),
+    ((1, 32, 64, 32, 40), torch.bfloat16, 22, True),
     ((1, 32, 64, 60, 80), torch.float64, 8, False),    # no oneDNN kernel for float64: an eighth
     ((2, 32, 64, 60, 80), torch.float32, 8, False),    # batches of two take oneDNN at any size
     ((1, 32, 64, 270, 480), torch.float32, 4, False),  # CHUNK_ELEMENTS caps it
@@ -101,9 +102,10 @@ def test_halo_pads_the_faces_with_zero_planes(fresh_seed):
 ])
 def test_chunk_planes_keeps_cpu_chunks_on_onednn(shape, dtype, planes, sized_for_onednn):
     assert chunk_planes(torch.empty(shape, dtype=dtype)) == planes
-    B, C, _, h, _ = shape
-    if sized_for_onednn:  # the smallest halo over the threshold
-        assert B * C * (planes + 2) * h > ONEDNN_MIN_NCDH >= B * C * (planes + 1) * h
+    B, C, D, h, _ = shape
+    if sized_for_onednn:  # every chunk's halo, the last one's too, over the threshold
+        assert B * C * (planes + 2) * h > ONEDNN_MIN_NCDH
+        assert D % planes == 0 or B * C * (D % planes + 2) * h > ONEDNN_MIN_NCDH
 
 
 def test_chunk_planes_under_a_one_element_cap_is_two(monkeypatch):
@@ -112,7 +114,8 @@ def test_chunk_planes_under_a_one_element_cap_is_two(monkeypatch):
 
 
 @pytest.mark.parametrize("shape, dtype, step, planes", [
-    ((1, 32, 64, 60, 80), torch.float32, 9, 6),      # 12 input planes: 32*12*60 > 20480 >= 32*11*60
+    # 12 input planes (6 outputs) pass 32*12*60 > 20480, but 32 = 5*6 + 2 leaves a short last chunk
+    ((1, 32, 64, 60, 80), torch.float32, 9, 8),
     ((1, 32, 64, 60, 80), torch.float64, 8, 4),      # half the step, as many input planes
     ((1, 32, 64, 270, 480), torch.bfloat16, 4, 2),   # oneDNN's size reached by 2 planes already
     ((1, 4, 7, 3, 3), torch.float32, 2, 3),          # never more than the output planes

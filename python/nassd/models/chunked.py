@@ -43,20 +43,34 @@ def onednn_planes(x: torch.Tensor) -> int:
 
 def chunk_planes(x: torch.Tensor) -> int:
     """Planes per chunk of a (B,C,D,h,w) volume (CHUNK_ELEMENTS, CHUNKS_AT_LEAST, and on the CPU
-    :func:`onednn_planes` with the halo), at least 2."""
+    :func:`onednn_planes` with the halo, for the last, shorter chunk too where a step within
+    CHUNK_ELEMENTS allows), at least 2."""
     B, C, D, h, w = x.shape
     per_plane = max(1, B * C * h * w)
-    elements = max(per_plane * D // CHUNKS_AT_LEAST, (onednn_planes(x) - 2) * per_plane)
-    return max(2, min(D, min(CHUNK_ELEMENTS, elements) // per_plane))
+    least = onednn_planes(x) - 2
+    elements = max(per_plane * D // CHUNKS_AT_LEAST, least * per_plane)
+    step = max(2, min(D, min(CHUNK_ELEMENTS, elements) // per_plane))
+    return _with_long_tail(step, D, least, min(D, CHUNK_ELEMENTS // per_plane))
+
+
+def _with_long_tail(step: int, planes: int, least: int, longest: int) -> int:
+    """The first step from ``step`` to ``longest`` whose last chunk (planes mod step) is empty
+    or at least ``least`` planes; ``step`` if none is."""
+    if least <= 0:
+        return step
+    return next((s for s in range(step, longest + 1)
+                 if planes % s == 0 or planes % s >= least), step)
 
 
 def pool_chunk_planes(y: torch.Tensor, step: int) -> int:
     """Output planes per chunk of a depth-halving convolution (kernel 2, stride 2 along depth) of
     y: half the ``step`` of y's own chunks (as many input planes), and on the CPU enough input
-    planes for oneDNN (:func:`onednn_planes`) within CHUNK_ELEMENTS."""
+    planes for oneDNN (:func:`onednn_planes`), the last chunk's too where it can be, within
+    CHUNK_ELEMENTS."""
     B, C, D, h, w = y.shape
     cap = min(max(1, D // 2), max(1, CHUNK_ELEMENTS // max(1, 2 * B * C * h * w)))
-    return max(1, step // 2, min(-(-onednn_planes(y) // 2), cap))
+    least = -(-onednn_planes(y) // 2)
+    return _with_long_tail(max(1, step // 2, min(least, cap)), D // 2, least, cap)
 
 
 def chunks(planes: int, step: int) -> List[Tuple[int, int]]:
