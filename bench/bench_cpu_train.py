@@ -1,9 +1,12 @@
-"""Training step of the demo model on the CPU: 3D convolution weights contiguous vs channels-last.
+"""Training step of the demo model on the CPU: convolution weights contiguous vs channels-last.
 
 One step of ``nassd demo``'s model (``nassd.demo.DEMO_MODEL``: the full architecture at small
-widths, 32 planes) on random inputs: forward, the NAS losses, backward, Adam. Both layouts of
-the Conv3d weights (``TrainConfig.channels_last``, on by default on the CPU) are timed in the
-same run, alternating, with the same weights and inputs; the ratio is contiguous / channels-last.
+widths, 32 planes) on random inputs: forward, the NAS losses, backward, Adam. Three layouts of
+the weights are timed in the same run, alternating, with the same weights and inputs:
+``contiguous``; ``channels_last_3d``, the Conv3d weights only; ``channels_last``, the Conv3d
+weights and every 2D convolution's (Conv2d and the slice networks: ``TrainConfig.channels_last``,
+on by default on the CPU). ``ratio`` is contiguous / channels_last, ``ratio_3d`` contiguous /
+channels_last_3d.
 
     PYTHONPATH=.:python python bench/bench_cpu_train.py --json bench/results/cpu-train.json
 """
@@ -25,16 +28,20 @@ from bench_train import make_batch, parse_size  # noqa: E402
 from nassd.demo import DEMO_MODEL  # noqa: E402
 from nassd.losses import NASLoss  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
-from nassd.models.inference import to_channels_last_3d  # noqa: E402
+from nassd.models.inference import to_channels_last_2d, to_channels_last_3d  # noqa: E402
+
+LAYOUTS = ("contiguous", "channels_last_3d", "channels_last")
 
 
-def demo_model(channels_last: bool) -> MVDNet:
+def demo_model(layout: str) -> MVDNet:
     torch.manual_seed(0)
     kwargs = {k.split(".", 1)[1]: tuple(v) if isinstance(v, list) else v
               for k, v in DEMO_MODEL.items()}
     model = MVDNet(ops="fused", **kwargs).train()
-    if channels_last:
+    if layout != "contiguous":
         to_channels_last_3d(model)
+    if layout == "channels_last":
+        to_channels_last_2d(model)
     return model
 
 
@@ -42,8 +49,8 @@ def run(sizes, views: int, warmup: int, iters: int) -> List[Dict]:
     rows = []
     for width, height, batch in sizes:
         steps = {}
-        for layout in ("contiguous", "channels_last"):
-            model = demo_model(layout == "channels_last")
+        for layout in LAYOUTS:
+            model = demo_model(layout)
             loss_fn = NASLoss(model.mindepth, model.num_planes, consistency=True, ops="fused")
             optimizer = torch.optim.Adam(model.parameters(), 1e-3)
             ref, src, K, T, depth, normal = make_batch(width, height, batch, views,
@@ -69,12 +76,13 @@ def run(sizes, views: int, warmup: int, iters: int) -> List[Dict]:
                 times[layout].append((time.perf_counter() - start) * 1e3)
         medians = {k: statistics.median(v) for k, v in times.items()}
         rows.append({"size": f"{width}x{height}", "batch": batch, "views": views,
-                     "contiguous_ms": medians["contiguous"],
-                     "channels_last_ms": medians["channels_last"],
-                     "ratio": medians["contiguous"] / medians["channels_last"]})
-        print(f"{width}x{height} B={batch}: contiguous {medians['contiguous']:.1f} ms, "
-              f"channels-last {medians['channels_last']:.1f} ms, "
-              f"{rows[-1]['ratio']:.2f}x", flush=True)
+                     **{f"{layout}_ms": medians[layout] for layout in LAYOUTS},
+                     "ratio": medians["contiguous"] / medians["channels_last"],
+                     "ratio_3d": medians["contiguous"] / medians["channels_last_3d"]})
+        print(f"{width}x{height} B={batch}: "
+              + ", ".join(f"{layout} {medians[layout]:.1f} ms" for layout in LAYOUTS)
+              + f"; contiguous / channels_last {rows[-1]['ratio']:.2f}x "
+              f"(3D only {rows[-1]['ratio_3d']:.2f}x)", flush=True)
     return rows
 
 

@@ -4,8 +4,9 @@ Settings (``--settings SETTING:DTYPE``):
 
 - ``eager``: the model as ``nassd evaluate`` runs it (fused ops, no gradients; ``bf16`` under
   ``torch.autocast``);
-- ``fast``: :class:`nassd.models.inference.FastInference` — channels-last 3D convolutions and
-  every stage compiled with ``torch.compile`` (what ``--fast`` turns on), in fp32 or bf16;
+- ``fast``: :class:`nassd.models.inference.FastInference` — channels-last 3D and 2D convolutions
+  and every stage compiled with ``torch.compile`` (what ``--fast`` turns on), in fp32 or bf16;
+- ``fast-cl3d``: the fast path with only the 3D weights channels-last (what the 2D layout gives);
 - ``fast-ncdhw``: the fast path without channels-last weights (to see what that layout gives).
 
 Every setting runs on a model built with the same seed (or loaded from ``--checkpoint``) at
@@ -42,9 +43,10 @@ from nassd.models.inference import (DEPTH_TOLERANCE, FastInference, agrees,  # n
 
 SETTINGS = {"eager": dict(channels_last=False, compile=False),
             "fast": dict(channels_last=True, compile=True),
+            "fast-cl3d": dict(channels_last=True, channels_last_2d=False, compile=True),
             "fast-ncdhw": dict(channels_last=False, compile=True)}
 AMP = {"fp32": "none", "bf16": "bf16"}
-DEFAULT_SETTINGS = ("eager:fp32", "eager:bf16", "fast:bf16", "fast:fp32")
+DEFAULT_SETTINGS = ("eager:fp32", "eager:bf16", "fast:bf16", "fast-cl3d:bf16", "fast:fp32")
 DEFAULT_SIZES = ("640x480:1", "1280x960:1")
 
 

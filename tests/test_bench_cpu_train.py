@@ -1,4 +1,4 @@
-"""bench/bench_cpu_train.py runs both layouts and writes its rows (at a tiny size)."""
+"""bench/bench_cpu_train.py runs the three layouts and writes its rows (at a tiny size)."""
 import json
 import os
 import sys
@@ -8,12 +8,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 import bench_cpu_train  # noqa: E402
 
 
-def test_both_layouts_are_timed_and_written(tmp_path):
+def test_every_layout_is_timed_and_written(tmp_path):
     out = tmp_path / "cpu-train.json"
     rows = bench_cpu_train.main(["--sizes", "32x32:1", "--views", "1", "--warmup", "0",
                                  "--iters", "1", "--json", str(out)])
     assert len(rows) == 1 and rows[0]["size"] == "32x32"
-    assert rows[0]["contiguous_ms"] > 0 and rows[0]["channels_last_ms"] > 0
+    assert all(rows[0][f"{layout}_ms"] > 0 for layout in bench_cpu_train.LAYOUTS)
     assert rows[0]["ratio"] == rows[0]["contiguous_ms"] / rows[0]["channels_last_ms"]
+    assert rows[0]["ratio_3d"] == rows[0]["contiguous_ms"] / rows[0]["channels_last_3d_ms"]
     saved = json.loads(out.read_text())
     assert saved["rows"] == rows and "command" in saved["facts"]

@@ -37,6 +37,8 @@ def test_bf16_channels_last_agrees_with_eager_fp32(batch, eager_depth):
     convs = [m for m in runner.modules() if isinstance(m, torch.nn.Conv3d)]
     assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last_3d)
                          for m in convs)
+    context = runner.model.context.net.weights
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in context)
     out = runner(*batch)
     assert out.depth.dtype == torch.float32
     agreement = depth_agreement(out.depth, eager_depth)

@@ -137,8 +137,10 @@ def test_efficient_is_a_switch_of_the_same_parameters():
 
 @pytest.mark.parametrize("efficient", [False, True], ids=["authors", "efficient"])
 def test_channels_last_weights_compute_the_same_function(device, fresh_seed, efficient):
-    # TrainConfig.channels_last (on by default on the CPU) only re-lays out the Conv3d weights.
-    from nassd.models.inference import to_channels_last_3d
+    # TrainConfig.channels_last (on by default on the CPU) only re-lays out the convolution
+    # weights: the Conv3d weights NDHWC, the Conv2d and slice-network weights NHWC.
+    from nassd.models.backend import SliceNet
+    from nassd.models.inference import to_channels_last_2d, to_channels_last_3d
     inputs = [t.to(device) for t in random_inputs(2, 2, 32, 28, dtype=torch.float64,
                                                  seed=fresh_seed % (1 << 30))]
     results = []
@@ -149,6 +151,10 @@ def test_channels_last_weights_compute_the_same_function(device, fresh_seed, eff
             assert to_channels_last_3d(model) > 0
             assert all(m.weight.is_contiguous(memory_format=torch.channels_last_3d)
                        for m in model.modules() if isinstance(m, torch.nn.Conv3d))
+            assert to_channels_last_2d(model) > 0
+            two_d = [m.weight for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+            two_d += [w for m in model.modules() if isinstance(m, SliceNet) for w in m.weights]
+            assert two_d and all(w.is_contiguous(memory_format=torch.channels_last) for w in two_d)
         results.append(_run(model, inputs))
     (out0, g0, s0), (out1, g1, s1) = results
     for name in ("depth_init", "depth", "normal"):

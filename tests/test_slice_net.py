@@ -140,3 +140,33 @@ def test_fresh_seed(device, reduce, fresh_seed):
     torch.testing.assert_close(
         nassd_ext.slice_net(volume, weights, dilations, shared, 0.1, reduce, 2),
         reference.slice_net(volume, weights, dilations, shared, 0.1, reduce), **TOL[torch.float64])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("reduce", ["sum", "normalized_sum", "none"])
+@pytest.mark.parametrize("with_shared", [True, False])
+def test_channels_last_weights(device, dtype, reduce, with_shared, fresh_seed):
+    """NHWC weights fold the slices into an NHWC batch: the same outputs and gradients, and each
+    weight's gradient comes back in that weight's layout (no copy at accumulation)."""
+    volume, weights, dilations, shared = make_inputs(device, dtype, seed=fresh_seed, S=6, H=9,
+                                                     W=11, with_shared=with_shared)
+    volume = noncontiguous(volume)
+    results = {}
+    for layout in (torch.contiguous_format, torch.channels_last):
+        ws = [w.detach().contiguous(memory_format=layout).requires_grad_() for w in weights]
+        leaves = [volume.detach().requires_grad_()] + ws
+        sh = None
+        if with_shared:
+            sh = shared.detach().requires_grad_()
+            leaves.append(sh)
+        out = nassd_ext.slice_net(leaves[0], ws, dilations, sh, 0.1, reduce, 4)
+        upstream = torch.randn(out.shape, generator=torch.Generator().manual_seed(fresh_seed),
+                               dtype=out.dtype).to(out.device)
+        grads = torch.autograd.grad((out * upstream).sum(), leaves)
+        for w, g in zip(ws, grads[1:1 + len(ws)]):
+            assert g.is_contiguous(memory_format=layout), (g.shape, g.stride())
+        results[layout] = (out, grads)
+    (out_a, grads_a), (out_b, grads_b) = results.values()
+    torch.testing.assert_close(out_b, out_a, **TOL[dtype])
+    for got, want in zip(grads_b, grads_a):
+        torch.testing.assert_close(got, want, **TOL[dtype])

@@ -51,15 +51,36 @@ void check_slice_net_inputs(const at::Tensor& volume, at::TensorList weights,
   }
 }
 
+// The layout of the slices folded into the batch: channels-last (NHWC) when the first layer's
+// weights are stored so, which makes the convolutions pick their channels-last kernels (cuDNN's
+// tensor-core kernels, oneDNN's blocked ones) without a layout conversion per layer.
+at::MemoryFormat slice_layout(at::TensorList weights) {
+  return weights[0].suggest_memory_format() == at::MemoryFormat::ChannelsLast
+             ? at::MemoryFormat::ChannelsLast
+             : at::MemoryFormat::Contiguous;
+}
+
+// A (B,k,C,H,W) view as a (B*k,C,H,W) tensor of the given layout (one copy).
+at::Tensor fold_slices(const at::Tensor& view, at::MemoryFormat layout) {
+  const auto B = view.size(0), k = view.size(1);
+  auto out = at::empty({B * k, view.size(2), view.size(3), view.size(4)},
+                       view.options().memory_format(layout));
+  out.view(view.sizes()).copy_(view);  // splitting the outer dimension is a view in either layout
+  return out;
+}
+
 // Slices [s0, s0+k) folded into the batch, with `shared` in front: (B*k, Cs+C, H, W).
 at::Tensor chunk_input(const at::Tensor& volume, const c10::optional<at::Tensor>& shared,
-                       int64_t s0, int64_t k) {
+                       int64_t s0, int64_t k, at::MemoryFormat layout) {
   const auto B = volume.size(0), C = volume.size(1), H = volume.size(3), W = volume.size(4);
-  auto x = volume.narrow(2, s0, k).transpose(1, 2).reshape({B * k, C, H, W});
-  if (!shared.has_value()) return x;
+  auto x = volume.narrow(2, s0, k).transpose(1, 2);  // (B,k,C,H,W)
+  if (!shared.has_value()) return fold_slices(x, layout);
   const auto Cs = shared->size(1);
-  auto s = shared->unsqueeze(1).expand({B, k, Cs, H, W}).reshape({B * k, Cs, H, W});
-  return at::cat({s, x}, 1);
+  auto out = at::empty({B * k, Cs + C, H, W}, volume.options().memory_format(layout));
+  auto parts = out.view({B, k, Cs + C, H, W});
+  parts.narrow(2, 0, Cs).copy_(shared->unsqueeze(1).expand({B, k, Cs, H, W}));
+  parts.narrow(2, Cs, C).copy_(x);
+  return out;
 }
 
 // conv3x3(dilation d, padding d, no bias) -> LeakyReLU for every layer. When `acts` is given it
@@ -98,7 +119,8 @@ at::Tensor slice_sum(const at::Tensor& volume, at::TensorList weights, at::IntAr
   auto acc = at::zeros({B, Cout, H, W}, volume.options().dtype(at::toOpMathType(volume.scalar_type())));
   for (int64_t s0 = 0; s0 < S; s0 += chunk) {
     const auto k = std::min(chunk, S - s0);
-    auto y = run_layers(chunk_input(volume, shared, s0, k), weights, dilations, slope, nullptr);
+    auto y = run_layers(chunk_input(volume, shared, s0, k, slice_layout(weights)), weights,
+                        dilations, slope, nullptr);
     acc.add_(y.view({B, k, Cout, H, W}).sum(1, false, acc.scalar_type()));
   }
   return acc.to(volume.scalar_type());
@@ -115,8 +137,8 @@ at::Tensor slice_net(const at::Tensor& volume, at::TensorList weights, at::IntAr
     auto out = at::empty({B, Cout, S, H, W}, volume.options());
     for (int64_t s0 = 0; s0 < S; s0 += chunk) {
       const auto k = std::min(chunk, S - s0);
-      auto y = run_layers(chunk_input(volume, shared, s0, k), weights, dilations, negative_slope,
-                          nullptr);
+      auto y = run_layers(chunk_input(volume, shared, s0, k, slice_layout(weights)), weights,
+                          dilations, negative_slope, nullptr);
       out.narrow(2, s0, k).copy_(y.view({B, k, Cout, H, W}).transpose(1, 2));
     }
     return out;
@@ -148,8 +170,10 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> slice_net_backward(
   }
 
   auto grad_volume = at::empty_like(volume, at::MemoryFormat::Contiguous);
+  // Each weight's gradient in the weight's own layout (autograd's layout contract: no copy).
   std::vector<at::Tensor> grad_weights;
-  for (const auto& w : weights) grad_weights.push_back(at::zeros(w.sizes(), w.options().dtype(opmath)));
+  for (const auto& w : weights) grad_weights.push_back(at::zeros_like(w, w.options().dtype(opmath)));
+  const auto layout = slice_layout(weights);
   auto grad_shared = shared.has_value()
                          ? at::zeros(shared->sizes(), shared->options().dtype(opmath))
                          : at::empty({0}, volume.options());
@@ -157,10 +181,10 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> slice_net_backward(
   for (int64_t s0 = 0; s0 < S; s0 += chunk) {
     const auto k = std::min(chunk, S - s0);
     std::vector<at::Tensor> acts;
-    run_layers(chunk_input(volume, shared, s0, k), weights, dilations, negative_slope, &acts);
-    at::Tensor g = mode == kSliceNone
-                       ? grad.narrow(2, s0, k).transpose(1, 2).reshape({B * k, Cout, H, W})
-                       : grad_each.unsqueeze(1).expand({B, k, Cout, H, W}).reshape({B * k, Cout, H, W});
+    run_layers(chunk_input(volume, shared, s0, k, layout), weights, dilations, negative_slope, &acts);
+    at::Tensor g = fold_slices(mode == kSliceNone ? grad.narrow(2, s0, k).transpose(1, 2)
+                                                  : grad_each.unsqueeze(1).expand({B, k, Cout, H, W}),
+                               layout);
     for (int64_t i = static_cast<int64_t>(weights.size()) - 1; i >= 0; --i) {
       const int64_t d = dilations[i];
       // The LeakyReLU's output acts[i+1] has the sign of its input (slope >= 0).

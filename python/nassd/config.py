@@ -135,7 +135,7 @@ class TrainConfig:
         return checkpoint, efficient
 
     def channels_last_on(self, device) -> bool:
-        """Whether the Conv3d weights are laid out channels-last on ``device``."""
+        """Whether the convolution weights (3D and 2D) are laid out channels-last on ``device``."""
         on_cpu = getattr(device, "type", str(device)) == "cpu"
         return on_cpu if self.channels_last is None else bool(self.channels_last)
 

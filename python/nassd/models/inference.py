@@ -7,7 +7,9 @@ as the eager model (the same weights, ops and soft-argmin); what changes is how:
 - ``amp="bf16"``: the model runs under ``torch.autocast(bfloat16)``; the ops keep their own
   policy (cameras, soft-argmin and losses in float32).
 - ``channels_last``: the 3D convolution weights are stored channels-last (NDHWC), so cuDNN picks
-  its channels-last kernels and the aggregation's activations stay in that layout.
+  its channels-last kernels and the aggregation's activations stay in that layout; with
+  ``channels_last_2d`` (the same by default) the 2D ones too (NHWC: the features, and the slice
+  networks of the context stage and NNet, whose slices ``slice_net`` then folds NHWC).
 - ``compile``: every stage's ``forward`` (features, aggregation, context, NNet, consistency) is
   compiled with ``torch.compile`` (the nassd ops have fake kernels, so they are traced as
   opaque calls). Stages, not the whole model, are compiled so that each can be timed; CUDA
@@ -32,6 +34,7 @@ import torch
 import torch.nn as nn
 
 from ..precision import autocast
+from .backend import SliceNet
 from .mvdnet import MVDNetOutput
 
 AMP_CHOICES = ("none", "bf16", "fp16")
@@ -61,6 +64,20 @@ def to_channels_last_3d(model: nn.Module) -> int:
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
             count += 1
     return count
+
+
+def to_channels_last_2d(model: nn.Module) -> int:
+    """Store every 2D convolution weight channels-last (NHWC); returns how many were converted.
+
+    That is every Conv2d and every layer of a :class:`~nassd.models.backend.SliceNet` (the
+    context network, NNet): ``slice_net`` then folds the slices into an NHWC batch, and the
+    convolutions take their channels-last kernels without a layout change per layer.
+    """
+    weights = [m.weight for m in model.modules() if isinstance(m, nn.Conv2d)]
+    weights += [w for m in model.modules() if isinstance(m, SliceNet) for w in m.weights]
+    for w in weights:
+        w.data = w.data.contiguous(memory_format=torch.channels_last)
+    return len(weights)
 
 
 def depth_agreement(depth: torch.Tensor, reference: torch.Tensor) -> Dict[str, float]:
@@ -121,6 +138,7 @@ class FastInference(nn.Module):
             ``channels_last`` its Conv3d weights are re-laid out in place).
         amp: ``"bf16"``, ``"fp16"`` or ``"none"`` (float32).
         channels_last: channels-last 3D convolution weights.
+        channels_last_2d: channels-last 2D convolution weights (None: as ``channels_last``).
         compile: compile each stage with ``torch.compile``.
         backend, mode: passed to ``torch.compile`` (``"inductor"``; ``"eager"`` traces only).
         time_stages: record the time of every stage (see :meth:`stage_times`).
@@ -128,15 +146,18 @@ class FastInference(nn.Module):
 
     def __init__(self, model: nn.Module, amp: str = "bf16", channels_last: bool = True,
                  compile: bool = True, backend: str = "inductor", mode: Optional[str] = None,
-                 time_stages: bool = False):
+                 time_stages: bool = False, channels_last_2d: Optional[bool] = None):
         super().__init__()
         if amp not in AMP_CHOICES:
             raise ValueError(f"amp must be one of {', '.join(AMP_CHOICES)}, got {amp!r}")
         self.model = model.eval()
         self.amp, self.channels_last, self.compiled = amp, bool(channels_last), bool(compile)
         self.stages = _stage_modules(model)
+        self.channels_last_2d = self.channels_last if channels_last_2d is None else bool(channels_last_2d)
         if self.channels_last:
             to_channels_last_3d(model)
+        if self.channels_last_2d:
+            to_channels_last_2d(model)
         if self.compiled:
             for m in self.stages.values():
                 m.forward = torch.compile(m.forward, backend=backend, mode=mode, dynamic=False)
