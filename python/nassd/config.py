@@ -106,10 +106,10 @@ class TrainConfig:
     # for checkpointing, unless the step fits the card without it (nassd.memory_plan).
     efficient: Optional[bool] = None
     checkpoint_activations: Optional[bool] = None
-    # Conv3d weights stored channels-last (NDHWC), so the 3D activations follow; same values.
-    # None: on the CPU, where oneDNN's 3D convolutions train the demo model 1.45x faster so
-    # (bench/bench_cpu_train.py);
-    # off on a GPU, where it has not been measured for training.
+    # Convolution weights stored channels-last, Conv3d NDHWC and the 2D ones (Conv2d, the slice
+    # networks) NHWC, so the activations follow; same values. None: on the CPU, where oneDNN
+    # trains the demo model 1.2x faster so (bench/bench_cpu_train.py); off on a GPU, where it
+    # has not been measured for training.
     channels_last: Optional[bool] = None
     # torch.backends.cudnn.benchmark: cuDNN times its algorithms once per convolution shape and
     # keeps the fastest. None: on for CUDA, where training crops have one shape (as DPSNet's
