@@ -1,12 +1,14 @@
 """Training step of the demo model on the CPU: convolution weights contiguous vs channels-last.
 
 One step of ``nassd demo``'s model (``nassd.demo.DEMO_MODEL``: the full architecture at small
-widths, 32 planes) on random inputs: forward, the NAS losses, backward, Adam. Three layouts of
-the weights are timed in the same run, alternating, with the same weights and inputs:
-``contiguous``; ``channels_last_3d``, the Conv3d weights only; ``channels_last``, the Conv3d
-weights and every 2D convolution's (Conv2d and the slice networks: ``TrainConfig.channels_last``,
-on by default on the CPU). ``ratio`` is contiguous / channels_last, ``ratio_3d`` contiguous /
-channels_last_3d.
+widths, 32 planes) on random inputs: forward, the NAS losses, backward, Adam. The layouts of the
+weights (``--layouts``) are timed in the same run, alternating, with the same weights and inputs:
+``contiguous``; ``channels_last_3d``, the Conv3d weights NDHWC (``TrainConfig.channels_last``,
+on by default on the CPU); and, opt-in, ``channels_last``: the Conv3d weights and every 2D
+convolution's (Conv2d and the slice networks) NHWC. That last one is not a training default:
+with it, oneDNN's 1x1 weight-gradient kernel of torch 2.13's CPU build sometimes spins forever or
+corrupts the heap (seen at small widths, bench/RESULTS.md). ``ratio`` is contiguous /
+channels_last_3d, ``ratio_2d`` contiguous / channels_last.
 
     PYTHONPATH=.:python python bench/bench_cpu_train.py --json bench/results/cpu-train.json
 """
@@ -31,6 +33,7 @@ from nassd.models import MVDNet  # noqa: E402
 from nassd.models.inference import to_channels_last_2d, to_channels_last_3d  # noqa: E402
 
 LAYOUTS = ("contiguous", "channels_last_3d", "channels_last")
+DEFAULT_LAYOUTS = ("contiguous", "channels_last_3d")
 
 
 def demo_model(layout: str) -> MVDNet:
@@ -45,11 +48,12 @@ def demo_model(layout: str) -> MVDNet:
     return model
 
 
-def run(sizes, views: int, warmup: int, iters: int) -> List[Dict]:
+def run(sizes, views: int, warmup: int, iters: int,
+        layouts=DEFAULT_LAYOUTS) -> List[Dict]:
     rows = []
     for width, height, batch in sizes:
         steps = {}
-        for layout in LAYOUTS:
+        for layout in layouts:
             model = demo_model(layout)
             loss_fn = NASLoss(model.mindepth, model.num_planes, consistency=True, ops="fused")
             optimizer = torch.optim.Adam(model.parameters(), 1e-3)
@@ -75,14 +79,16 @@ def run(sizes, views: int, warmup: int, iters: int) -> List[Dict]:
                 step()
                 times[layout].append((time.perf_counter() - start) * 1e3)
         medians = {k: statistics.median(v) for k, v in times.items()}
-        rows.append({"size": f"{width}x{height}", "batch": batch, "views": views,
-                     **{f"{layout}_ms": medians[layout] for layout in LAYOUTS},
-                     "ratio": medians["contiguous"] / medians["channels_last"],
-                     "ratio_3d": medians["contiguous"] / medians["channels_last_3d"]})
+        row = {"size": f"{width}x{height}", "batch": batch, "views": views,
+               **{f"{layout}_ms": medians[layout] for layout in layouts}}
+        for key, layout in (("ratio", "channels_last_3d"), ("ratio_2d", "channels_last")):
+            if "contiguous" in medians and layout in medians:
+                row[key] = medians["contiguous"] / medians[layout]
+        rows.append(row)
         print(f"{width}x{height} B={batch}: "
-              + ", ".join(f"{layout} {medians[layout]:.1f} ms" for layout in LAYOUTS)
-              + f"; contiguous / channels_last {rows[-1]['ratio']:.2f}x "
-              f"(3D only {rows[-1]['ratio_3d']:.2f}x)", flush=True)
+              + ", ".join(f"{layout} {medians[layout]:.1f} ms" for layout in layouts)
+              + "".join(f"; {key} {row[key]:.2f}x" for key in ("ratio", "ratio_2d") if key in row),
+              flush=True)
     return rows
 
 
@@ -94,9 +100,12 @@ def main(argv=None) -> List[Dict]:
     parser.add_argument("--views", type=int, default=2, help="source views (the demo's 2)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--iters", type=int, default=7)
+    parser.add_argument("--layouts", nargs="+", choices=LAYOUTS, default=list(DEFAULT_LAYOUTS),
+                        help=f"weight layouts to time (default {' '.join(DEFAULT_LAYOUTS)})")
     parser.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
-    rows = run(args.sizes, args.views, args.warmup, args.iters)
+    layouts = list(dict.fromkeys(args.layouts))
+    rows = run(args.sizes, args.views, args.warmup, args.iters, layouts)
     if args.json:
         _timing.write_results(args.json, {
             "machine": f"{platform.machine()}, {torch.get_num_threads()} threads",

@@ -262,14 +262,8 @@ def test_channels_last_is_the_cpu_default_and_a_switch(data_dir, tmp_path):
     from nassd.train import build_model
 
     def layouts(config, device):
-        # channels-last or not, for the weights where the two layouts differ (not 1x1 kernels)
-        model = build_model(config, device)
-        three_d = {m.weight.is_contiguous(memory_format=torch.channels_last_3d)
-                   for m in model.modules() if isinstance(m, nn.Conv3d)}
-        two_d = {m.weight.is_contiguous(memory_format=torch.channels_last)
-                 for m in model.modules()
-                 if isinstance(m, nn.Conv2d) and m.weight.shape[1] > 1 and m.weight.shape[2:] != (1, 1)}
-        return three_d | two_d
+        return {m.weight.is_contiguous(memory_format=torch.channels_last_3d)
+                for m in build_model(config, device).modules() if isinstance(m, nn.Conv3d)}
 
     config = tiny_config(data_dir, tmp_path)
     assert config.channels_last is None and layouts(config, "cpu") == {True}

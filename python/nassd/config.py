@@ -106,10 +106,11 @@ class TrainConfig:
     # for checkpointing, unless the step fits the card without it (nassd.memory_plan).
     efficient: Optional[bool] = None
     checkpoint_activations: Optional[bool] = None
-    # Convolution weights stored channels-last, Conv3d NDHWC and the 2D ones (Conv2d, the slice
-    # networks) NHWC, so the activations follow; same values. None: on the CPU, where oneDNN
-    # trains the demo model 1.2x faster so (bench/bench_cpu_train.py); off on a GPU, where it
-    # has not been measured for training.
+    # Conv3d weights stored channels-last (NDHWC), so the 3D activations follow; same values.
+    # None: on the CPU, where oneDNN trains the demo model 1.04-1.45x faster so
+    # (bench/bench_cpu_train.py); off on a GPU, where it has not been measured for training.
+    # The 2D weights stay contiguous here: with them channels-last, oneDNN's 1x1 weight-gradient
+    # kernel (torch 2.13 CPU) sometimes spins forever or corrupts the heap (bench/RESULTS.md).
     channels_last: Optional[bool] = None
     # torch.backends.cudnn.benchmark: cuDNN times its algorithms once per convolution shape and
     # keeps the fastest. None: on for CUDA, where training crops have one shape (as DPSNet's
@@ -135,7 +136,7 @@ class TrainConfig:
         return checkpoint, efficient
 
     def channels_last_on(self, device) -> bool:
-        """Whether the convolution weights (3D and 2D) are laid out channels-last on ``device``."""
+        """Whether the Conv3d weights are laid out channels-last on ``device``."""
         on_cpu = getattr(device, "type", str(device)) == "cpu"
         return on_cpu if self.channels_last is None else bool(self.channels_last)
 

@@ -50,7 +50,7 @@ from .logging_utils import TrainLogger
 from .losses import NASLoss, depth_mask
 from .models import NASModel
 from .memory_plan import plan_checkpointing
-from .models.inference import to_channels_last_2d, to_channels_last_3d
+from .models.inference import to_channels_last_3d
 from .precision import autocast, grad_scaler
 from .progress import TrainProgress
 
@@ -98,7 +98,6 @@ def build_model(config: TrainConfig, device="cpu", checkpoint: Optional[bool] = 
                            efficient=efficient)
     if config.channels_last_on(device):
         to_channels_last_3d(model)
-        to_channels_last_2d(model)
     return model
 
 
