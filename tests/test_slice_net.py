@@ -148,7 +148,7 @@ def test_fresh_seed(device, reduce, fresh_seed):
 def test_channels_last_weights(device, dtype, reduce, with_shared, fresh_seed):
     """NHWC weights fold the slices into an NHWC batch: the same outputs and gradients, and each
     weight's gradient comes back in that weight's layout (no copy at accumulation)."""
-    if device == "cpu" and dtype == torch.float32:
+    if torch.device(device).type == "cpu" and dtype == torch.float32:
         pytest.skip("oneDNN's channels-last weight gradients: no default CPU path takes them "
                     "(TrainConfig.channels_last keeps the 2D weights contiguous)")
     volume, weights, dilations, shared = make_inputs(device, dtype, seed=fresh_seed, S=6, H=9,
