@@ -7,7 +7,9 @@ Settings (``--settings SETTING:DTYPE``):
 - ``fast``: :class:`nassd.models.inference.FastInference` — channels-last 3D and 2D convolutions
   and every stage compiled with ``torch.compile`` (what ``--fast`` turns on), in fp32 or bf16;
 - ``fast-cl3d``: the fast path with only the 3D weights channels-last (what the 2D layout gives);
-- ``fast-ncdhw``: the fast path without channels-last weights (to see what that layout gives).
+- ``fast-ncdhw``: the fast path without channels-last weights (to see what that layout gives);
+- ``eager-cl``: the eager model with channels-last 3D and 2D weights, not compiled (what
+  ``--fast`` does on the CPU).
 
 Every setting runs on a model built with the same seed (or loaded from ``--checkpoint``) at
 every size. CUDA: median of ``torch.cuda.Event`` times over ``--iters`` forwards after
@@ -19,6 +21,9 @@ percentile of the relative difference, held to ``DEPTH_TOLERANCE`` of
 
     # GPU: the sizes and settings
     PYTHONPATH=.:python python bench/bench_infer.py --device cuda --json bench/results/infer-h100.json
+    # CPU: the eager model against --fast's CPU path (channels-last weights)
+    PYTHONPATH=.:python python bench/bench_infer.py --device cpu --sizes 320x240:1 \\
+        --settings eager-cl:fp32 --iters 3 --warmup 1 --json bench/results/infer-cpu.json
     # CPU smoke check at a tiny size and width (compile traced only):
     PYTHONPATH=.:python python bench/bench_infer.py --device cpu --tiny --sizes 32x32:1 \\
         --planes 8 --iters 1 --warmup 1 --compile-backend eager
@@ -44,7 +49,8 @@ from nassd.models.inference import (DEPTH_TOLERANCE, FastInference, agrees,  # n
 SETTINGS = {"eager": dict(channels_last=False, compile=False),
             "fast": dict(channels_last=True, compile=True),
             "fast-cl3d": dict(channels_last=True, channels_last_2d=False, compile=True),
-            "fast-ncdhw": dict(channels_last=False, compile=True)}
+            "fast-ncdhw": dict(channels_last=False, compile=True),
+            "eager-cl": dict(channels_last=True, compile=False)}
 AMP = {"fp32": "none", "bf16": "bf16"}
 DEFAULT_SETTINGS = ("eager:fp32", "eager:bf16", "fast:bf16", "fast-cl3d:bf16", "fast:fp32")
 DEFAULT_SIZES = ("640x480:1", "1280x960:1")

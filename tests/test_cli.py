@@ -77,6 +77,12 @@ def test_infer_from_scene_and_from_files(trained, tmp_path, capsys):
     for name in ("depth.svg", "normal.svg", "confidence.svg"):
         assert (tmp_path / "b" / name).read_bytes().startswith(b"<?xml"), name
 
+    # --fast on the CPU: channels-last weights, the same depth to float32 reassociation.
+    assert run_cli("infer", "--checkpoint", checkpoint, "--scene", scene_dir, "--ref-frame", 1,
+                   "--ops", "reference", "--fast", "--out-dir", tmp_path / "c") == 0
+    assert "time per stage" in capsys.readouterr().out
+    np.testing.assert_allclose(np.load(tmp_path / "c" / "depth.npy"), depth, rtol=1e-3)
+
 
 def test_infer_without_checkpoint_fails_clearly(capsys):
     assert run_cli("infer", "--scene", "x") == 1

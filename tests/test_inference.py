@@ -72,10 +72,15 @@ def test_depth_agreement_and_tolerance():
         FastInference(tiny_model(), amp="fp8")
 
 
-def test_fast_flag_keeps_eager_model_off_gpu():
-    model = tiny_model()
-    with pytest.warns(RuntimeWarning, match="no effect on cpu"):
-        assert fast_inference(model, torch.device("cpu")) is model
+def test_fast_flag_on_cpu_lays_out_the_weights_only(batch, eager_depth):
+    runner = fast_inference(tiny_model(), torch.device("cpu"))
+    assert isinstance(runner, FastInference) and not runner.compiled and runner.amp == "none"
+    two_d = [m.weight for m in runner.modules() if isinstance(m, torch.nn.Conv2d)]
+    two_d += list(runner.model.context.net.weights)
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in two_d)
+    out = runner(*batch)
+    agreement = depth_agreement(out.depth, eager_depth)
+    assert agrees(agreement, "none"), agreement
 
 
 def test_bench_infer_tiny(tmp_path):

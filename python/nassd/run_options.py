@@ -14,5 +14,6 @@ def add_run_options(parser: argparse.ArgumentParser, *, amp: bool = True,
         parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
     if fast:
         parser.add_argument("--fast", action="store_true",
-                            help="on a GPU: bf16, channels-last 3D convolutions and torch.compile "
-                                 "(eager if compiling fails); prints the time per stage")
+                            help="on a GPU: bf16, channels-last convolutions and torch.compile "
+                                 "(eager if compiling fails); on the CPU: channels-last "
+                                 "convolutions only; prints the time per stage")

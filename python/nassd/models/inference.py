@@ -232,13 +232,13 @@ class FastInference(nn.Module):
 
 def fast_inference(model: nn.Module, device: torch.device, amp: str = "bf16",
                    time_stages: bool = True) -> nn.Module:
-    """The command line's ``--fast``: :class:`FastInference` with bf16, channels-last 3D
-    convolutions and ``torch.compile`` on a GPU. Elsewhere the eager model is kept (the fast
-    path is made for cuDNN and Triton), with a warning."""
+    """The command line's ``--fast``. On a GPU: :class:`FastInference` with bf16, channels-last
+    3D and 2D convolutions and ``torch.compile``. Elsewhere only the layout: channels-last
+    weights in float32, not compiled (oneDNN's channels-last kernels: 1.3x at 320x240 on two
+    cores, ``bench/results/infer-cpu.json``; inductor's CPU code is not what this path is for)."""
     if device.type != "cuda":
-        warnings.warn(f"--fast: no effect on {device.type}; running the eager model",
-                      RuntimeWarning, stacklevel=2)
-        return model
+        return FastInference(model, amp="none", channels_last=True, compile=False,
+                             time_stages=time_stages)
     return FastInference(model, amp=amp, time_stages=time_stages)
 
 
