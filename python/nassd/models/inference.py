@@ -135,7 +135,7 @@ class FastInference(nn.Module):
 
     Args:
         model: a trained MVDNet or NASModel (put in eval mode; its weights are shared, and with
-            ``channels_last`` its Conv3d weights are re-laid out in place).
+            ``channels_last`` its convolution weights are re-laid out in place).
         amp: ``"bf16"``, ``"fp16"`` or ``"none"`` (float32).
         channels_last: channels-last 3D convolution weights.
         channels_last_2d: channels-last 2D convolution weights (None: as ``channels_last``).
