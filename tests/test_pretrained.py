@@ -1,6 +1,7 @@
-"""The shipped model (models/): it loads, and on a real DeMoN sample it beats the untrained one.
+"""The shipped model (models/): it loads, and it beats the untrained model of its configuration
+on photographic synthetic scenes rendered here and on the real DeMoN samples.
 
-Skipped only while no shipped model file exists (it comes from the GPU study, bench/RESULTS.md).
+Skipped while no shipped model file exists; the DeMoN cases also while no samples are found.
 """
 import os
 from pathlib import Path
@@ -10,12 +11,15 @@ import pytest
 from cli_helpers import run_cli
 from nassd.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.data import DemonDataset
+from nassd.data.synthetic import write_synthetic_dataset
 from nassd.datasets import ResizedDataset
 from nassd.evaluate import evaluate_model
 from nassd.train import build_model
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "nassd_synthetic_bf16.pt"
+# NASSD_SAMPLE_DATA names the DeMoN samples; else the checkout's sibling shared/ folder.
+SAMPLES_SET = "NASSD_SAMPLE_DATA" in os.environ
 SAMPLES = Path(os.environ.get("NASSD_SAMPLE_DATA", REPO / ".." / "shared" / "data" / "demon_samples"))
 pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped model at {SHIPPED}")
 
@@ -23,22 +27,39 @@ pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped model
 def sample_scenes() -> list[Path]:
     scenes = sorted(p for p in SAMPLES.iterdir() if (p / "cam.txt").is_file()) \
         if SAMPLES.is_dir() else []
+    if not scenes and SAMPLES_SET:
+        pytest.fail(f"NASSD_SAMPLE_DATA={SAMPLES}: no DeMoN scene folders (with cam.txt) there")
     if not scenes:
-        pytest.fail(f"no DeMoN samples at {SAMPLES} (set NASSD_SAMPLE_DATA)")
+        pytest.skip(f"no DeMoN samples at {SAMPLES} (set NASSD_SAMPLE_DATA)")
     return scenes
 
 
-def test_shipped_model_is_better_than_untrained_on_a_demon_sample():
+def abs_rel_trained_and_untrained(dataset) -> tuple[float, float]:
     ckpt = load_checkpoint(SHIPPED)
-    assert ckpt.get("commit") and SHIPPED.stat().st_size <= 16 * 10 ** 6
+    assert ckpt.get("commit") and ckpt.get("weights_dtype") in ("bf16", "fp16")
+    assert SHIPPED.stat().st_size <= 16 * 10 ** 6
     model, config = model_from_checkpoint(ckpt)
-    dataset = ResizedDataset(DemonDataset(sample_scenes(), num_sources=None), (240, 320))
     depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
-    kwargs = dict(device="cpu", depth_range=depth_range, progress=False)
+    kwargs = dict(device="cpu", depth_range=depth_range, progress=False, batch_size=4)
     trained = evaluate_model(model, dataset, **kwargs).summary["all"]["abs_rel"]
     untrained = evaluate_model(build_model(config), dataset, **kwargs).summary["all"]["abs_rel"]
+    return trained, untrained
+
+
+def test_shipped_model_is_better_than_untrained_on_a_demon_sample():
+    dataset = ResizedDataset(DemonDataset(sample_scenes(), num_sources=None), (240, 320))
+    trained, untrained = abs_rel_trained_and_untrained(dataset)
     # a clear margin: bf16 rounding alone moves an untrained model's Abs Rel a little
     assert trained < 0.9 * untrained, (trained, untrained)
+
+
+def test_shipped_model_is_better_than_untrained_on_new_photographic_scenes(tmp_path):
+    # Scenes of a seed the model was not trained on (its data: seed 0), rendered here.
+    scenes = write_synthetic_dataset(tmp_path, 4, 3, 240, 320, seed=12345, test_fraction=0.0,
+                                     textures="photo")
+    dataset = DemonDataset(scenes, num_sources=None)
+    trained, untrained = abs_rel_trained_and_untrained(dataset)
+    assert trained < 0.8 * untrained, (trained, untrained)
 
 
 def test_infer_runs_the_shipped_model_on_cpu(tmp_path):

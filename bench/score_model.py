@@ -1,0 +1,78 @@
+"""Score a trained model against the untrained model of its own configuration, on the test split
+of each data set, at one size; one JSON file with the card, torch, the model's commit and step,
+and the metrics per data set and region of both.
+
+    PYTHONPATH=.:python python bench/score_model.py models/nassd_synthetic_bf16.pt \
+        --data synthetic=data/photo --data demon=../shared/data/demon_samples --size 240x320 \
+        --json bench/results/cpu-model.json
+
+The untrained model is ``nassd.train.build_model(config)``: its weights follow from the
+configuration's seed, as at step 0 of the run that trained the model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from nassd.checkpoint import load_checkpoint, model_from_checkpoint
+from nassd.config import parse_size
+from nassd.datasets import ResizedDataset, build_dataset
+from nassd.evaluate import evaluate_model
+from nassd.train import build_model
+
+
+def card_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model", type=Path, help="a checkpoint or an exported model")
+    parser.add_argument("--data", action="append", required=True, metavar="NAME=PATH",
+                        help="a DeMoN-layout data set (synthetic or demon), repeatable")
+    parser.add_argument("--size", type=parse_size, default=(240, 320), help="HxW (default 240x320)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", type=Path, required=True)
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    ckpt = load_checkpoint(args.model)
+    trained, config = model_from_checkpoint(ckpt, path=args.model)
+    untrained = build_model(config)
+    depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
+    results = {}
+    for item in args.data:
+        name, sep, path = item.partition("=")
+        if not sep or name not in ("synthetic", "demon"):
+            raise SystemExit(f"--data must be synthetic=PATH or demon=PATH, got {item!r}")
+        dataset = ResizedDataset(build_dataset(name, path, "test", None), tuple(args.size))
+        results[name] = {}
+        for label, model in (("trained", trained), ("untrained", untrained)):
+            start = time.perf_counter()
+            report = evaluate_model(model.to(device), dataset, device, depth_range,
+                                    progress=False, batch_size=4)
+            results[name][label] = report.summary
+            print(f"{name} {label}: abs_rel {report.summary['all']['abs_rel']:.4f} "
+                  f"({len(dataset)} images, {time.perf_counter() - start:.0f} s)")
+    row = {"model": str(args.model), "step": int(ckpt["step"]), "commit": ckpt.get("commit"),
+           "weights_dtype": ckpt.get("weights_dtype", "fp32"), "model_config": ckpt["config"]["model"],
+           "size": list(args.size), "card": card_name(device), "torch": torch.__version__,
+           "command": " ".join(["python", "bench/score_model.py",
+                               *(sys.argv[1:] if argv is None else map(str, argv))]),
+           "results": results}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(row, indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The small model that models/nassd_synthetic_bf16.pt holds until the GPU study ships its
+# full-width one (bench/study_drive.py ship): the architecture of `nassd demo` (DEMO_MODEL in
+# python/nassd/demo.py: 32 planes from 0.5 m, feature_base 8), trained on the CPU on
+# photographic synthetic scenes, exported in bf16 and scored against its untrained self.
+#
+#   bash bench/train_cpu_model.sh WORK [SECONDS]
+# WORK holds the data (300 scenes of 3 views at 240x320, seed 0) and the run; SECONDS is the
+# training time budget (default 5700: about 5000 steps on a 2-core VM). Then:
+#   models/nassd_synthetic_bf16.pt   the last checkpoint's weights in bf16, its config, the commit
+#   bench/results/cpu-model.json     trained vs untrained, synthetic test scenes and DeMoN samples
+# NASSD_COMMIT names the commit (default: git rev-parse --short HEAD). The steps done within the
+# time budget depend on the machine; the file records them.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK=${1:?usage: train_cpu_model.sh WORK [SECONDS]}
+BUDGET=${2:-5700}
+DEMON=${NASSD_SAMPLE_DATA:-../shared/data/demon_samples}
+COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
+PY=${PYTHON:-$(command -v python || command -v python3)}
+export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
+nassd() { "$PY" -m nassd.cli "$@"; }
+MODEL=(num_planes=32 mindepth=0.5 feature_channels=16 feature_base=8 "feature_blocks=[1,1,1,1]"
+       volume_channels=8 "context_widths=[16,16,16,16,16,16]" nnet_channels=8
+       "nnet_widths=[16,16,16,16,16,16]")
+SETS=()
+for kv in "${MODEL[@]}"; do SETS+=(--set "model.$kv"); done
+
+[ -f "$WORK/data/train.txt" ] || nassd synth "$WORK/data" --scenes 300 --views 3 --height 240 \
+  --width 320 --seed 0 --textures photo --workers "$(nproc)"
+# Crops of 128x160 keep the focal length of the 240x320 images (the model is run at 240x320);
+# lr 1e-3 halves every 3000 steps.
+nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sources 2 \
+  --crop 128x160 --batch-size 2 --lr 1e-3 --set optim.schedule=step --set optim.step_size=3000 \
+  --steps 20000 --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
+  --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress
+CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
+mkdir -p models
+"$PY" -c "from nassd.compact_checkpoint import export_model as e; print(e('$CKPT', 'models/nassd_synthetic_bf16.pt', 'bf16', '$COMMIT'))"
+"$PY" bench/score_model.py models/nassd_synthetic_bf16.pt --data "synthetic=$WORK/data" \
+  --data "demon=$DEMON" --size 240x320 --json bench/results/cpu-model.json
