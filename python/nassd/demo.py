@@ -12,9 +12,10 @@ The model is the full architecture with small widths (feature_base 8, 32 planes)
 rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
 
 ``--pretrained MODEL`` skips training: it scores a trained model (a checkpoint or an exported
-model, compact_checkpoint.py) against the untrained model of the same configuration, at the
-model's training size and on photographic scenes unless ``--size`` / ``--textures`` say
-otherwise, and draws its pictures — what a trained model does, in seconds to a minute.
+model, compact_checkpoint.py) against the untrained model of the same configuration, at
+240x320 (the size of the scenes the shipped models are trained on: a training crop keeps their
+focal length, so the crop size is not the image size) and on photographic scenes unless
+``--size`` / ``--textures`` say otherwise, and draws its pictures — what a trained model does, in seconds to a minute.
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--scenes", type=int, default=24, help="synthetic scenes (25%% test)")
     parser.add_argument("--size", type=parse_size,
                         help="image size HxW, multiples of 4 (default 64x96; with --pretrained "
-                             "the model's training crop)")
+                             "240x320)")
     parser.add_argument("--textures", choices=TEXTURE_STYLES,
                         help="synthetic texture style (default solid; with --pretrained photo)")
     parser.add_argument("--pretrained", type=Path, metavar="MODEL",
@@ -124,7 +125,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.pretrained is not None:
         pretrained = load_checkpoint(args.pretrained)
         config = config_from_dict(pretrained["config"], f"{args.pretrained}: config")
-        size = args.size or tuple(config.data.crop or (240, 320))
+        size = args.size or (240, 320)
         textures = args.textures or "photo"
         config = apply_overrides(config, {"device": args.device, "ops": args.ops})
     else:
