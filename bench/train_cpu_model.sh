@@ -10,7 +10,9 @@
 #   models/nassd_synthetic_bf16.pt   the last checkpoint's weights in bf16, its config, the commit
 #   bench/results/cpu-model.json     trained vs untrained, synthetic test scenes and DeMoN samples
 # NASSD_COMMIT names the commit (default: git rev-parse --short HEAD). The steps done within the
-# time budget depend on the machine; the file records them.
+# time budget depend on the machine; the file records them. Run again on the same WORK, the
+# script continues the run from its latest checkpoint (exactly: weights, optimizer, step, data
+# order, RNG) for another SECONDS, then exports and scores the new last checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:?usage: train_cpu_model.sh WORK [SECONDS]}
@@ -28,12 +30,14 @@ for kv in "${MODEL[@]}"; do SETS+=(--set "model.$kv"); done
 
 [ -f "$WORK/data/train.txt" ] || nassd synth "$WORK/data" --scenes 300 --views 3 --height 240 \
   --width 320 --seed 0 --textures photo --workers "$(nproc)"
+RESUME=()
+compgen -G "$WORK/run/checkpoints/step_*.pt" > /dev/null && RESUME=(--resume)
 # Crops of 128x160 keep the focal length of the 240x320 images (the model is run at 240x320);
 # lr 1e-3 halves every 3000 steps.
 nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sources 2 \
   --crop 128x160 --batch-size 2 --lr 1e-3 --set optim.schedule=step --set optim.step_size=3000 \
   --steps 20000 --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
-  --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress
+  --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress ${RESUME[@]+"${RESUME[@]}"}
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
 mkdir -p models
 "$PY" -c "from nassd.compact_checkpoint import export_model as e; print(e('$CKPT', 'models/nassd_synthetic_bf16.pt', 'bf16', '$COMMIT'))"
