@@ -138,3 +138,6 @@ target_compile_definitions(_C PRIVATE
   NASSD_CUDA_VERSION="${_nassd_cuda_version}")
 
 install(TARGETS _C LIBRARY DESTINATION nassd_ext)
+# The shipped model travels inside the wheel, beside the package that looks for it
+# (python/nassd/shipped.py); a source tree reads it from models/.
+install(FILES models/nassd_synthetic_bf16.pt DESTINATION nassd/weights OPTIONAL)

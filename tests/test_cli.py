@@ -84,9 +84,14 @@ def test_infer_from_scene_and_from_files(trained, tmp_path, capsys):
     np.testing.assert_allclose(np.load(tmp_path / "c" / "depth.npy"), depth, rtol=1e-3)
 
 
-def test_infer_without_checkpoint_fails_clearly(capsys):
-    assert run_cli("infer", "--scene", "x") == 1
-    assert "needs --checkpoint" in capsys.readouterr().err
+def test_without_checkpoint_or_shipped_model_the_commands_fail_clearly(tmp_path, monkeypatch,
+                                                                        capsys):
+    # An installation without the shipped model (tests/test_pretrained.py runs the one with it).
+    monkeypatch.setattr("nassd.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
+    for command in (("infer", "--scene", tmp_path), ("evaluate",), ("demo", "--pretrained")):
+        assert run_cli(*command) == 1
+        err = capsys.readouterr().err
+        assert "needs --checkpoint" in err and "no shipped model" in err, (command, err)
 
 
 def test_infer_missing_pose_file(trained, tmp_path, capsys):

@@ -6,6 +6,7 @@ Skipped while no shipped model file exists; the DeMoN cases also while no sample
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cli_helpers import run_cli
@@ -14,6 +15,7 @@ from nassd.data import DemonDataset
 from nassd.data.synthetic import write_synthetic_dataset
 from nassd.datasets import ResizedDataset
 from nassd.evaluate import evaluate_model
+from nassd.shipped import shipped_model
 from nassd.train import build_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,3 +68,16 @@ def test_infer_runs_the_shipped_model_on_cpu(tmp_path):
     assert run_cli("infer", "--checkpoint", SHIPPED, "--scene", sample_scenes()[0], "--size",
                    "240x320", "--device", "cpu", "--out-dir", tmp_path) == 0
     assert (tmp_path / "depth.npy").is_file() and (tmp_path / "points.ply").is_file()
+
+
+def test_infer_defaults_to_the_shipped_model(tmp_path, capsys):
+    # Without --checkpoint, infer says it runs the shipped model and gives what naming it gives.
+    assert shipped_model().read_bytes() == SHIPPED.read_bytes()
+    scene = write_synthetic_dataset(tmp_path / "data", 1, 3, 60, 80, seed=7, test_fraction=0.0,
+                                    textures="photo")[0]
+    assert run_cli("infer", "--scene", scene, "--device", "cpu", "--out-dir", tmp_path / "a") == 0
+    assert f"using the shipped model {shipped_model()}" in capsys.readouterr().out
+    assert run_cli("infer", "--checkpoint", SHIPPED, "--scene", scene, "--device", "cpu",
+                   "--out-dir", tmp_path / "b") == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "a" / "depth.npy"),
+                                  np.load(tmp_path / "b" / "depth.npy"))

@@ -85,8 +85,9 @@ def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, t
     assert set(timings["seconds"]) == {"sfm", "setup", "depth", "fusion"}
 
 
-def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, capsys):
+def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, monkeypatch, capsys):
     images, model = posed_photos
+    monkeypatch.setattr("nassd.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
     assert run_cli("reconstruct", images, tmp_path / "a", "--colmap", model) == 1
     assert "needs --checkpoint" in capsys.readouterr().err
     lonely = tmp_path / "one"

@@ -39,6 +39,7 @@ from .evaluate import (EvalReport, evaluate_model, format_table, picture_writer,
                        to_device, write_report)
 from .pictures import add_format_option, save_figure, summary_figure
 from .run_options import add_run_options
+from .shipped import checkpoint_or_shipped
 from .train import build_model, train
 from .viz import draw_all
 
@@ -104,9 +105,9 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
                              "240x320)")
     parser.add_argument("--textures", choices=TEXTURE_STYLES,
                         help="synthetic texture style (default solid; with --pretrained photo)")
-    parser.add_argument("--pretrained", type=Path, metavar="MODEL",
-                        help="a trained checkpoint or exported model: score it instead of "
-                             "training one")
+    parser.add_argument("--pretrained", type=Path, nargs="?", const=True, metavar="MODEL",
+                        help="a trained checkpoint or exported model (alone: the shipped "
+                             "model): score it instead of training one")
     parser.add_argument("--demon-dir", type=Path,
                         help="also evaluate on this DeMoN-layout folder, resized to --size")
     parser.add_argument("--pictures", type=int, default=4, help="pictures per data set")
@@ -123,8 +124,10 @@ def run_demo(args: argparse.Namespace) -> int:
     out_dir, progress = args.out_dir, not args.no_progress
     pretrained = None
     if args.pretrained is not None:
-        pretrained = load_checkpoint(args.pretrained)
-        config = config_from_dict(pretrained["config"], f"{args.pretrained}: config")
+        pretrained_path = checkpoint_or_shipped(
+            None if args.pretrained is True else args.pretrained, "demo --pretrained")
+        pretrained = load_checkpoint(pretrained_path)
+        config = config_from_dict(pretrained["config"], f"{pretrained_path}: config")
         size = args.size or (240, 320)
         textures = args.textures or "photo"
         config = apply_overrides(config, {"device": args.device, "ops": args.ops})
@@ -176,7 +179,7 @@ def run_demo(args: argparse.Namespace) -> int:
         model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
                                          path=checkpoint)
     else:
-        checkpoint, steps = args.pretrained, int(pretrained["step"])
+        checkpoint, steps = pretrained_path, int(pretrained["step"])
         model, _ = model_from_checkpoint(pretrained, ops=args.ops, path=checkpoint)
     trained = evaluate_all(model.to(device), "trained", draw=True)
     draw_all(model, shown, out_dir / "viz", device, args.ops, fmt=args.figure_format)

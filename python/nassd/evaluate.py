@@ -225,7 +225,8 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                     "RMSE log, delta thresholds; normal angle statistics; disparity EPE, "
                     ">1/>3 px and KITTI D1 for rectified stereo; per planar/textureless region "
                     "where labels exist. Writes metrics.json and per_image.csv.")
-    parser.add_argument("--checkpoint", required=True, type=Path, help="a nassd checkpoint")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="a nassd checkpoint (default: the shipped model)")
     parser.add_argument("--data", action="append", default=[], metavar="NAME=PATH",
                         help="data set to evaluate (repeatable; default: the checkpoint's "
                              "training data set, test split)")
@@ -271,9 +272,12 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     if args.batch_size > 1 and args.size is None:
         raise ValueError("--batch-size > 1 needs --size HxW (images of one size to batch)")
+    from .shipped import checkpoint_or_shipped
+
+    checkpoint = checkpoint_or_shipped(args.checkpoint, "evaluate")
     device = choose_device(args.device)
-    ckpt = load_checkpoint(args.checkpoint)
-    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=args.checkpoint)
+    ckpt = load_checkpoint(checkpoint)
+    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=checkpoint)
     model.to(device)
     if args.fast:
         from .models.inference import fast_inference
@@ -302,7 +306,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
         print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
-        "checkpoint": str(args.checkpoint), "step": int(ckpt["step"]),
+        "checkpoint": str(checkpoint), "step": int(ckpt["step"]),
         "depth_range": list(depth_range),
         "depth_protocol": "sweep range" if args.max_depth is None else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")

@@ -36,6 +36,7 @@ from .pictures import (add_format_option, depth_panel, depth_range, map_figure, 
                        probability_panel, save_figure)
 from .ply import write_ply
 from .run_options import add_run_options
+from .shipped import checkpoint_or_shipped
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
@@ -128,7 +129,8 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
         description="Run a trained model on one reference image and its source views, given "
                     "as files (--ref, --src, --K, --poses) or as a DeMoN scene folder "
                     "(--scene, --ref-frame).")
-    parser.add_argument("--checkpoint", type=Path, help="a trained nassd checkpoint (required)")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="a trained nassd checkpoint (default: the shipped model)")
     parser.add_argument("--ref", type=Path, help="reference image")
     parser.add_argument("--src", type=Path, nargs="+", default=[], help="source image(s)")
     parser.add_argument("--K", type=Path, help="3x3 intrinsics text file (pixels of --ref)")
@@ -150,9 +152,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_infer(args: argparse.Namespace) -> int:
-    if args.checkpoint is None:
-        raise ValueError("no model: nassd infer needs --checkpoint PATH, a checkpoint written "
-                         "by nassd train (runs/<name>/checkpoints/best.pt) or nassd demo")
+    checkpoint = checkpoint_or_shipped(args.checkpoint, "infer")
     if args.scene is not None:
         sample = sample_from_scene(args.scene, args.ref_frame, args.src_frames)
     else:
@@ -165,8 +165,8 @@ def run_infer(args: argparse.Namespace) -> int:
     sample = resize_sample(sample, network_size(*sample["ref_image"].shape[-2:],
                                                 max_size=args.size))
     device = choose_device(args.device)
-    model, config = model_from_checkpoint(load_checkpoint(args.checkpoint), ops=args.ops,
-                                          path=args.checkpoint)
+    model, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
+                                          path=checkpoint)
     model.to(device)
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
     if args.fast:

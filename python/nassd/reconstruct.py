@@ -31,11 +31,7 @@ from tqdm import tqdm
 
 from .config import parse_size
 from .run_options import add_run_options
-
-# The checkpoint used without --checkpoint: none ships yet (a trained model will be pointed to
-# here), so the flag is required for now.
-DEFAULT_CHECKPOINT: Optional[Path] = None
-
+from .shipped import checkpoint_or_shipped
 
 def predict_views(model, samples: list[dict], device: torch.device, amp: str, batch_size: int,
                   on_view, progress: bool = True) -> None:
@@ -70,8 +66,8 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                     "fusion into OUT_DIR/fused.ply with a picture, OUT_DIR/preview.png.")
     parser.add_argument("images", type=Path, help="folder of photos (JPEG or PNG)")
     parser.add_argument("out_dir", type=Path, help="output folder")
-    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT,
-                        help="a trained nassd checkpoint (required: no model ships yet)")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="a trained nassd checkpoint (default: the shipped model)")
     parser.add_argument("--colmap", type=Path, metavar="MODEL_DIR",
                         help="use this COLMAP model (text or binary) instead of running SfM")
     parser.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"),
@@ -109,9 +105,6 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from .infer import write_outputs
     from .ply import write_ply
 
-    if args.checkpoint is None:
-        raise ValueError("no model: nassd reconstruct needs --checkpoint PATH, a checkpoint "
-                         "written by nassd train (runs/<name>/checkpoints/best.pt)")
     names = colmap.list_images(args.images)
     if len(names) < 2:
         raise ValueError(f"{args.images}: {len(names)} image(s); reconstruct needs at least 2 "
@@ -119,8 +112,9 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     if args.num_sources < 1 or args.batch_size < 1 or args.min_views < 1:
         raise ValueError("--num-sources, --batch-size and --min-views must be >= 1")
     device = choose_device(args.device)
-    net, config = model_from_checkpoint(load_checkpoint(args.checkpoint), ops=args.ops,
-                                        path=args.checkpoint)
+    checkpoint = checkpoint_or_shipped(args.checkpoint, "reconstruct")
+    net, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
+                                        path=checkpoint)
     net.to(device)
     out_dir = args.out_dir
     timings, start = {}, time.perf_counter()
