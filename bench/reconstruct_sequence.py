@@ -7,7 +7,10 @@ fusion of its ground-truth depth maps.
 Writes ``OUT_DIR/images/`` (the sequence), runs ``nassd reconstruct OUT_DIR/images
 OUT_DIR/run`` (SfM included) and prints its ``timings.json``; without ``--checkpoint`` the model
 is the default architecture, untrained (the timings do not depend on the weights). Also writes
-``OUT_DIR/ground_truth_preview.png``: the fusion stage on the true depth maps, normals and poses.
+``OUT_DIR/ground_truth_preview.png``: the fusion stage on the true depth maps, normals and poses,
+and ``OUT_DIR/scores.json``: the fused cloud against that true one, once SfM's frame is mapped
+onto the true frame by the similarity that best aligns the cameras (precision, recall and
+F-score at 2, 5 and 10 cm; ``nassd.cloud_metrics``).
 """
 
 from __future__ import annotations
@@ -17,16 +20,22 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from nassd.checkpoint import save_checkpoint
 from nassd.cli import main
+from nassd.cloud_metrics import align_cameras, camera_centers, cloud_scores
 from nassd.cloud_preview import render_cloud_preview
 from nassd.config import config_from_dict
+from nassd.data.colmap import read_colmap_model
 from nassd.data.io import write_rgb
 from nassd.data.synthetic_photo import render_sequence
 from nassd.fusion import fuse_depth_maps
 from nassd.models import NASModel
+from nassd.ply import read_ply
+
+TAUS = (0.02, 0.05, 0.10)   # metres; the sequence's cameras are 0.15 m apart, 1-6 m from walls
 
 
 def untrained_checkpoint(path: Path) -> Path:
@@ -35,6 +44,25 @@ def untrained_checkpoint(path: Path) -> Path:
     model = NASModel.build(**config.model.build_kwargs())
     return save_checkpoint({"step": 0, "config": config.to_dict(), "model": model.state_dict()},
                            path)
+
+
+def score_reconstruction(run_dir: Path, image_dir: Path, sequence: dict,
+                         truth_points: np.ndarray) -> dict:
+    """The fused cloud of ``run_dir`` in the true frame, scored against ``truth_points``."""
+    if (run_dir / "undistorted" / "sparse").is_dir():     # the model reconstruct used
+        views = read_colmap_model(run_dir / "undistorted" / "sparse",
+                                  run_dir / "undistorted" / "images")
+    else:
+        views = max((read_colmap_model(d, image_dir) for d in (run_dir / "sparse").iterdir()),
+                    key=len)
+    true_poses = sequence["poses"][[int(Path(name).stem) for name in views.names]]
+    s, R, t = align_cameras(views.poses, true_poses)
+    residual = np.linalg.norm(s * views.centers @ R.T + t - camera_centers(true_poses), axis=1)
+    cloud = read_ply(run_dir / "fused.ply")
+    points = s * np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64) @ R.T + t
+    return {"registered": len(views), "sfm_scale": s,
+            "camera_alignment_rms": float(np.sqrt((residual ** 2).mean())),
+            "true_points": int(len(truth_points)), **cloud_scores(points, truth_points, TAUS)}
 
 
 def main_bench(argv=None) -> int:
@@ -66,6 +94,11 @@ def main_bench(argv=None) -> int:
                    str(checkpoint), "--no-progress", *extra])
     if status == 0:
         print(json.dumps(json.loads((out / "run" / "timings.json").read_text()), indent=2))
+        scores = score_reconstruction(out / "run", out / "images", sequence, truth.points)
+        (out / "scores.json").write_text(json.dumps(
+            {"checkpoint": str(args.checkpoint or "untrained"), "command": sys.argv, **scores},
+            indent=2))
+        print(json.dumps(scores, indent=2))
     return status
 
 
