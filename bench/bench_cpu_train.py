@@ -1,6 +1,6 @@
 """Training step of the demo model on the CPU: convolution weights contiguous vs channels-last.
 
-One step of ``nassd demo``'s model (``nassd.demo.DEMO_MODEL``: the full architecture at small
+One step of ``nassd demo``'s model (``nassd.training.demo.DEMO_MODEL``: the full architecture at small
 widths, 32 planes) on random inputs: forward, the NAS losses, backward, Adam. The layouts of the
 weights (``--layouts``) are timed in the same run, alternating, with the same weights and inputs:
 ``contiguous``; ``channels_last_3d``, the Conv3d weights NDHWC (``TrainConfig.channels_last``,
@@ -27,8 +27,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 from bench_train import make_batch, parse_size  # noqa: E402
-from nassd.demo import DEMO_MODEL  # noqa: E402
-from nassd.losses import NASLoss  # noqa: E402
+from nassd.training.demo import DEMO_MODEL  # noqa: E402
+from nassd.training.losses import NASLoss  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
 from nassd.models.inference import to_channels_last_2d, to_channels_last_3d  # noqa: E402
 

@@ -68,7 +68,7 @@ def parse_setting(text: str):
 def build_model(args, device: torch.device) -> torch.nn.Module:
     """The same weights for every setting: the checkpoint's, or a fixed seed's."""
     if args.checkpoint:
-        from nassd.checkpoint import load_checkpoint, model_from_checkpoint
+        from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 
         model, _ = model_from_checkpoint(load_checkpoint(args.checkpoint), ops="fused",
                                          path=args.checkpoint)

@@ -9,7 +9,7 @@ random images with a small camera motion. Settings:
   nodes, DESIGN.md Models);
 - ``torch_best``: reference ops + ``torch.utils.checkpoint`` (plain PyTorch's best; with bf16);
 - ``fused``: fused ops + the efficient formulation without checkpointing, what ``nassd train``
-  runs on a GPU where the step fits without it (``nassd.memory_plan``).
+  runs on a GPU where the step fits without it (``nassd.training.memory_plan``).
 Switches plain PyTorch has (``--cudnn-benchmark``, ``--channels-last``) apply to every row of a
 run alike.
 
@@ -52,7 +52,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
-from nassd.losses import NASLoss  # noqa: E402
+from nassd.training.losses import NASLoss  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
 from nassd.models.inference import to_channels_last_3d  # noqa: E402
 

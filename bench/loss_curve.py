@@ -32,7 +32,7 @@ from typing import Dict, List
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 from nassd.cli import main as nassd  # noqa: E402
-from nassd.logging_utils import read_csv_log  # noqa: E402
+from nassd.runtime.logging_utils import read_csv_log  # noqa: E402
 
 PATHS = {
     "reference": ["--ops", "reference", "--no-efficient", "--no-checkpoint-activations"],

@@ -1,4 +1,4 @@
-"""Plots of benchmark results, studies and training logs (the figures of ``nassd.plots``).
+"""Plots of benchmark results, studies and training logs (the figures of ``nassd.pictures.plots``).
 
     PYTHONPATH=.:python python bench/plot_results.py memory bench/results/train-h200.json \
         --out bench/results/train-h200.png
@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.pictures import save_figure
-from nassd.plots import memory_vs_resolution, metric_over_steps, read_json, study_bars
+from nassd.pictures.figures import save_figure
+from nassd.pictures.plots import memory_vs_resolution, metric_over_steps, read_json, study_bars
 
 
 def main() -> None:

@@ -12,7 +12,7 @@ the model (features, aggregation, context, nnet, the soft-argmin and loss in ``m
 - the peak of live tensor bytes over the step (a ``TorchDispatchMode`` following every storage
   the step allocates, through weak references), in forward and in backward, with the part
   running at each peak. The fused ``slice_net``'s chunks, made and freed inside the op, count
-  on top of what is live after it (``nassd.memory_plan.op_working_set``);
+  on top of what is live after it (``nassd.training.memory_plan.op_working_set``);
 - the floating-point operations of the step by part and phase (``torch.utils.flop_counter``'s
   formulas: convolutions, their backwards, matrix products; 2 per multiply-add), recomputations
   included: the arithmetic a card has to do, against which a measured step time is read. The
@@ -60,8 +60,8 @@ from bench_train import (DTYPES, SETTINGS, TINY, make_batch, parse_combo,  # noq
 from _timing import git_commit  # noqa: E402
 from cpu_allocations import CpuAllocations  # noqa: E402
 from cuda_history import AllocatorHistory, by_site, peak_of_trace  # noqa: E402
-from nassd.losses import NASLoss  # noqa: E402
-from nassd.memory_plan import LiveStorages, no_value_checks  # noqa: E402
+from nassd.training.losses import NASLoss  # noqa: E402
+from nassd.training.memory_plan import LiveStorages, no_value_checks  # noqa: E402
 from nassd.models import MVDNet  # noqa: E402
 
 PARTS = ("features", "aggregation", "context", "nnet")
@@ -151,7 +151,7 @@ class PartTracker:
 
 
 class LiveTensors(LiveStorages):
-    """The live storages of the step (``nassd.memory_plan.LiveStorages``), each tagged with the
+    """The live storages of the step (``nassd.training.memory_plan.LiveStorages``), each tagged with the
     part that made it and the op, and the peak per phase (forward, then backward) with the
     live bytes by part and the largest tensors at it.
     """

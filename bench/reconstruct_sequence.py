@@ -10,7 +10,7 @@ is the default architecture, untrained (the timings do not depend on the weights
 ``OUT_DIR/ground_truth_preview.png``: the fusion stage on the true depth maps, normals and poses,
 and ``OUT_DIR/scores.json``: the fused cloud against that true one, once SfM's frame is mapped
 onto the true frame by the similarity that best aligns the cameras (precision, recall and
-F-score at 2, 5 and 10 cm; ``nassd.cloud_metrics``).
+F-score at 2, 5 and 10 cm; ``nassd.evaluation.cloud_metrics``).
 """
 
 from __future__ import annotations
@@ -23,17 +23,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nassd.checkpoint import save_checkpoint
+from nassd.training.checkpoint import save_checkpoint
 from nassd.cli import main
-from nassd.cloud_metrics import align_cameras, camera_centers, cloud_scores
-from nassd.cloud_preview import render_cloud_preview
-from nassd.config import config_from_dict
-from nassd.data.colmap import read_colmap_model
+from nassd.evaluation.cloud_metrics import align_cameras, camera_centers, cloud_scores
+from nassd.pictures.cloud_preview import render_cloud_preview
+from nassd.training.config import config_from_dict
+from nassd.mvs.colmap import read_colmap_model
 from nassd.data.io import write_rgb
-from nassd.data.synthetic_photo import render_sequence
-from nassd.fusion import fuse_depth_maps
+from nassd.data.synthetic.photo import render_sequence
+from nassd.mvs.fusion import fuse_depth_maps
 from nassd.models import NASModel
-from nassd.ply import read_ply
+from nassd.data.ply import read_ply
 
 TAUS = (0.02, 0.05, 0.10)   # metres; the sequence's cameras are 0.15 m apart, 1-6 m from walls
 

@@ -6,7 +6,7 @@ and the metrics per data set and region of both.
         --data synthetic=data/photo --data demon=../shared/data/demon_samples --size 240x320 \
         --json bench/results/cpu-model.json
 
-The untrained model is ``nassd.train.build_model(config)``: its weights follow from the
+The untrained model is ``nassd.training.loop.build_model(config)``: its weights follow from the
 configuration's seed, as at step 0 of the run that trained the model.
 """
 
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import torch
 
-from nassd.checkpoint import load_checkpoint, model_from_checkpoint
-from nassd.config import parse_size
-from nassd.datasets import ResizedDataset, build_dataset
-from nassd.evaluate import evaluate_model
-from nassd.train import build_model
+from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
+from nassd.training.config import parse_size
+from nassd.data.datasets import ResizedDataset, build_dataset
+from nassd.evaluation.evaluator import evaluate_model
+from nassd.training.loop import build_model
 
 
 def card_name(device: torch.device) -> str:

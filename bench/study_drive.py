@@ -75,7 +75,7 @@ def card_slug(card: str) -> str:
 
 def packed_step(folder: Path, name: str = "checkpoint"):
     """The step of the packed checkpoint in ``folder``, or None."""
-    from nassd.compact_checkpoint import find_parts
+    from nassd.training.compact_checkpoint import find_parts
 
     parts = find_parts(folder, name)
     return int(torch.load(parts[0], weights_only=True)["step"]) if parts else None
@@ -100,7 +100,7 @@ def results_of(results: Path, card: str) -> dict[str, list[dict]]:
 
 
 def cmd_prepare(args) -> int:
-    from nassd.data.textures import copy_photos
+    from nassd.data.synthetic.textures import copy_photos
 
     demon = DEVICE_DATA / "demon_samples"
     if not demon.is_dir():
@@ -138,8 +138,8 @@ def cmd_next(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    from nassd.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
-                                          unpack_checkpoint)
+    from nassd.training.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
+                                                   unpack_checkpoint)
 
     returned = Path(args.dir)
     result = json.loads((returned / "result.json").read_text())
@@ -176,7 +176,7 @@ def cmd_collect(args) -> int:
 
 
 def cmd_ship(args) -> int:
-    from nassd.compact_checkpoint import export_model, unpack_checkpoint
+    from nassd.training.compact_checkpoint import export_model, unpack_checkpoint
 
     rows = results_of(args.results, args.card).get(args.run)
     if not rows:

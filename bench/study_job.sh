@@ -4,7 +4,7 @@
 # RUN from its packed checkpoint (or start it), train to its next step target or until the
 # wall-clock limit, evaluate on the held-out synthetic scenes and the DeMoN samples, and write
 # everything flat into $OUT (at most 7 files, each under 16 MiB):
-#   checkpoint.<i>of<n>.pt  the packed stage-1 checkpoint (nassd.compact_checkpoint), or for a
+#   checkpoint.<i>of<n>.pt  the packed stage-1 checkpoint (nassd.training.compact_checkpoint), or for a
 #                           stage-2 run model.<i>of<n>.pt: its bf16 weights (stage 2 cannot resume)
 #   result.json             setting, seed, steps, card, commit, timings, metrics per data set/region
 #   logs.tar.gz             train_log.csv, val_log.csv, config.yaml, eval per_image.csv, job.log
@@ -71,13 +71,13 @@ ARGS=(--dataset synthetic --data-path "$SCRATCH/data" --num-sources 2 --crop "$S
 START_STEP=0
 case "$SETTING" in
   a) ARGS+=(--set model.with_nnet=false) ;;
-  c) "$PY" -c "from nassd.compact_checkpoint import unpack_checkpoint as u; u('$CARRIED', '$WORK/init.pt', 'init')" \
+  c) "$PY" -c "from nassd.training.compact_checkpoint import unpack_checkpoint as u; u('$CARRIED', '$WORK/init.pt', 'init')" \
        || { echo "setting c needs $CARRIED/init.*of*.pt (study_drive.py stage2-init)"; exit 1; }
      START_STEP=$("$PY" -c "import torch; print(torch.load('$WORK/init.pt', weights_only=True)['step'])")
      ARGS+=(--stage 2 --init-from "$WORK/init.pt") ;;
 esac
 if [ "$SETTING" != c ] && ls "$CARRIED"/checkpoint.*of*.pt >/dev/null 2>&1; then
-  "$PY" -c "from nassd.compact_checkpoint import unpack_checkpoint as u; u('$CARRIED', '$WORK/resume.pt')" || exit 1
+  "$PY" -c "from nassd.training.compact_checkpoint import unpack_checkpoint as u; u('$CARRIED', '$WORK/resume.pt')" || exit 1
   START_STEP=$("$PY" -c "import torch; print(torch.load('$WORK/resume.pt', weights_only=True)['step'])")
   ARGS+=(--resume "$WORK/resume.pt")
 fi
@@ -104,11 +104,11 @@ echo "== $(elapsed) s: pack"
 rm -f "$OUT"/checkpoint.*of*.pt "$OUT"/model.*of*.pt
 if [ "$SETTING" = c ]; then
   "$PY" -c "
-from nassd.compact_checkpoint import export_model, pack_checkpoint
+from nassd.training.compact_checkpoint import export_model, pack_checkpoint
 export_model('$CKPT', '$WORK/model.pt', 'bf16', '${NASSD_COMMIT:-unknown}', max_bytes=None)
 pack_checkpoint('$WORK/model.pt', '$OUT', 'model')" || exit 1
 else
-  "$PY" -c "from nassd.compact_checkpoint import pack_checkpoint; pack_checkpoint('$CKPT', '$OUT')" || exit 1
+  "$PY" -c "from nassd.training.compact_checkpoint import pack_checkpoint; pack_checkpoint('$CKPT', '$OUT')" || exit 1
 fi
 "$PY" bench/study_result.py --run "$RUN" --setting "$SETTING" --seed "$SEED" --total "$TOTAL" \
   --start-step "$START_STEP" --checkpoint "$CKPT" --metrics "$WORK/eval/metrics.json" \

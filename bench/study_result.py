@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from nassd.checkpoint import load_checkpoint
+from nassd.training.checkpoint import load_checkpoint
 
 SETTINGS = {"a": "depth only", "b": "+ NNet (lambda_n = 3)",
             "c": "(b), then stage 2: consistency module + lambda_c L_c"}

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The small model that models/nassd_synthetic_bf16.pt holds until the GPU study ships its
 # full-width one (bench/study_drive.py ship): the architecture of `nassd demo` (DEMO_MODEL in
-# python/nassd/demo.py: 32 planes from 0.5 m, feature_base 8), trained on the CPU on
+# python/nassd/training/demo.py: 32 planes from 0.5 m, feature_base 8), trained on the CPU on
 # photographic synthetic scenes, exported in bf16 and scored against its untrained self.
 #
 #   bash bench/train_cpu_model.sh WORK [SECONDS]
@@ -40,6 +40,6 @@ nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sour
   --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress ${RESUME[@]+"${RESUME[@]}"}
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
 mkdir -p models
-"$PY" -c "from nassd.compact_checkpoint import export_model as e; print(e('$CKPT', 'models/nassd_synthetic_bf16.pt', 'bf16', '$COMMIT'))"
+"$PY" -c "from nassd.training.compact_checkpoint import export_model as e; print(e('$CKPT', 'models/nassd_synthetic_bf16.pt', 'bf16', '$COMMIT'))"
 "$PY" bench/score_model.py models/nassd_synthetic_bf16.pt --data "synthetic=$WORK/data" \
   --data "demon=$DEMON" --size 240x320 --json bench/results/cpu-model.json

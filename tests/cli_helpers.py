@@ -9,7 +9,7 @@ import numpy as np
 import yaml
 
 from nassd.cli import main
-from nassd.config import TrainConfig, apply_overrides
+from nassd.training.config import TrainConfig, apply_overrides
 from nassd.data import write_synthetic_dataset
 
 # The full architecture at widths a 2-core CPU trains in a fraction of a second per step.

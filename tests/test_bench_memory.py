@@ -93,7 +93,7 @@ def test_allocator_history_names_what_is_alive_at_its_peak():
         return {"filename": path, "line": line, "name": "f"}
 
     chunked = [frame("/usr/lib/torch/nn/functional.py", 5),
-               frame("/repo/python/nassd/models/chunked.py", 10)]
+               frame("/repo/python/nassd/models/lean/chunked.py", 10)]
     probe = [frame("/repo/bench/probe_memory.py", 3)]
 
     def event(action, addr, size, frames=()):
@@ -114,7 +114,7 @@ def test_allocator_history_names_what_is_alive_at_its_peak():
     assert peak == 2900
     assert [e["addr"] for e in alive] == [4, 2]
     assert cuda_history.by_site(alive) == [
-        (3000 / 2 ** 20, 2, "nassd/models/chunked.py:10 (f)")]
+        (3000 / 2 ** 20, 2, "nassd/models/lean/chunked.py:10 (f)")]
     assert cuda_history.site(trace[3]["frames"]) == "bench/probe_memory.py:3 (f)"
     assert cuda_history.site([frame("/usr/lib/torch/x.py", 1)]) == "/usr/lib/torch/x.py:1 (f)"
     assert cuda_history.peak_of_trace(trace[:2]) == (0, [])

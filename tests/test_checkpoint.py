@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from nassd.atomic import atomic_write
-from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, CheckpointManager,
-                              capture_rng_state, latest_checkpoint, load_checkpoint,
-                              newest_intact_checkpoint, restore_rng_state, save_atomic,
-                              state_checksum)
+from nassd.runtime.atomic import atomic_write
+from nassd.training.checkpoint import (FORMAT, VERSION, CheckpointError, CheckpointManager,
+                                       capture_rng_state, latest_checkpoint, load_checkpoint,
+                                       newest_intact_checkpoint, restore_rng_state, save_atomic,
+                                       state_checksum)
 
 
 def _state(step):

@@ -1,4 +1,4 @@
-"""nassd.models.chunked: the depth-chunked backward pieces against autograd of the plain layers.
+"""nassd.models.lean.chunked: the depth-chunked backward pieces against autograd of the plain layers.
 
 Every piece is run with several chunk sizes (one plane's chunk excluded where the op needs two),
 on odd sizes and non-contiguous inputs, in float64, train and eval mode.
@@ -10,9 +10,9 @@ import torch.nn.functional as F
 
 from conftest import noncontiguous
 from model_helpers import randomise_batch_norms
-from nassd.models import chunked
-from nassd.models.chunked import (ONEDNN_MIN_NCDH, ChunkedBN, chunk_planes, halo, input_grad_,
-                                   pool_chunk_planes, weight_grad)
+from nassd.models.lean import chunked
+from nassd.models.lean.chunked import (ONEDNN_MIN_NCDH, ChunkedBN, chunk_planes, halo, input_grad_,
+                                       pool_chunk_planes, weight_grad)
 
 
 def _rand(g, *shape, device):

@@ -87,7 +87,7 @@ def test_infer_from_scene_and_from_files(trained, tmp_path, capsys):
 def test_without_checkpoint_or_shipped_model_the_commands_fail_clearly(tmp_path, monkeypatch,
                                                                         capsys):
     # An installation without the shipped model (tests/test_pretrained.py runs the one with it).
-    monkeypatch.setattr("nassd.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
+    monkeypatch.setattr("nassd.training.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
     for command in (("infer", "--scene", tmp_path), ("evaluate",), ("demo", "--pretrained")):
         assert run_cli(*command) == 1
         err = capsys.readouterr().err
@@ -131,7 +131,7 @@ def test_demo_with_a_tiny_budget(tmp_path, capsys):
 
 
 def test_bench_runs_the_scripts_or_says_where_they_are(tmp_path, monkeypatch, capfd):
-    import nassd.bench_command as bench_command
+    import nassd.commands.bench as bench_command
 
     monkeypatch.setattr(bench_command, "bench_dir", lambda: tmp_path)
     assert run_cli("bench", "ops") == 1
@@ -178,7 +178,7 @@ def test_infer_rejects_a_source_image_of_another_size(trained, tmp_path, capsys)
 def test_infer_refuses_a_checkpoint_with_nan_weights(trained, tmp_path, capsys):
     import torch
 
-    from nassd.checkpoint import CheckpointManager, load_checkpoint
+    from nassd.training.checkpoint import CheckpointManager, load_checkpoint
 
     data_dir, checkpoint = trained
     state = load_checkpoint(checkpoint)

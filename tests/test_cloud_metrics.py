@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from nassd.cloud_metrics import align_cameras, camera_centers, cloud_scores
+from nassd.evaluation.cloud_metrics import align_cameras, camera_centers, cloud_scores
 
 
 def random_rotation(rng) -> np.ndarray:

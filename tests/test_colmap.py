@@ -9,13 +9,13 @@ import torch
 
 from colmap_helpers import write_colmap_model
 from data_helpers import mean_abs_error, warp_to_reference
-from nassd.data.colmap import (colmap_intrinsics, depth_range, read_colmap_model,
-                               resample_to_intrinsics, undistort_model, world_to_camera)
+from nassd.mvs.colmap import (colmap_intrinsics, depth_range, read_colmap_model,
+                              resample_to_intrinsics, undistort_model, world_to_camera)
 from nassd.data.demon import read_scene
 from nassd.data.geometry import relative_pose
 from nassd.data.io import write_rgb
 from nassd.data.sample import load_image
-from nassd.data.synthetic import look_at, random_rotation
+from nassd.data.synthetic.cameras import look_at, random_rotation
 
 SAMPLES = Path("/work/shared/data/demon_samples")
 SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"]

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from nassd.data.synthetic import look_at
+from nassd.data.synthetic.cameras import look_at
 from nassd.data.view_selection import (baseline_angle_weight, covisibility_scores,
                                        select_covisible_views)
 

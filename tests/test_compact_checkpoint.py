@@ -5,11 +5,11 @@ import pytest
 import torch
 
 from cli_helpers import run_cli, tiny_config, write_tiny_data
-from nassd.checkpoint import (CheckpointError, load_checkpoint, model_from_checkpoint,
-                              save_atomic, save_checkpoint)
-from nassd.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
-                                      unpack_checkpoint)
-from nassd.train import build_model, train
+from nassd.training.checkpoint import (CheckpointError, load_checkpoint, model_from_checkpoint,
+                                       save_atomic, save_checkpoint)
+from nassd.training.compact_checkpoint import (export_model, find_parts, pack_checkpoint,
+                                               unpack_checkpoint)
+from nassd.training.loop import build_model, train
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from data_helpers import mean_abs_error, warp_to_reference
 from nassd.data.augment import Compose, PhotometricJitter, RandomScaleCrop, scale_and_crop
 from nassd.data.demon import DemonDataset
 from nassd.data.sample import make_sample
-from nassd.data.synthetic import write_synthetic_dataset
+from nassd.data.synthetic.dataset import write_synthetic_dataset
 
 H, W = 60, 80
 

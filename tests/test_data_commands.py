@@ -3,9 +3,9 @@ import argparse
 import numpy as np
 
 from data_helpers import angle_degrees, smooth_interior
-from nassd.data.commands import add_prepare_normals_parser, add_synth_parser
+from nassd.commands.data import add_prepare_normals_parser, add_synth_parser
 from nassd.data.demon import DemonDataset
-from nassd.data.synthetic import write_synthetic_dataset
+from nassd.data.synthetic.dataset import write_synthetic_dataset
 
 
 def parser():

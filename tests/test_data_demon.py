@@ -10,7 +10,7 @@ from data_helpers import angle_degrees, mean_abs_error, warp_to_reference
 from nassd.data.demon import DemonDataset
 from nassd.data.geometry import backproject
 from nassd.data.normal_files import nas_normal_path, write_nas_normal
-from nassd.data.synthetic import write_synthetic_dataset
+from nassd.data.synthetic.dataset import write_synthetic_dataset
 
 SAMPLES = Path("/work/shared/data/demon_samples")
 SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"]

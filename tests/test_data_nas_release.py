@@ -15,7 +15,7 @@ from PIL import Image
 
 from cli_helpers import run_cli, write_tiny_config
 from nassd.data.demon import DemonDataset
-from nassd.datasets import build_dataset
+from nassd.data.datasets import build_dataset
 
 H, W, FRAMES = 12, 16, 3
 K = np.array([[14.0, 0.0, 7.5], [0.0, 14.0, 5.5], [0.0, 0.0, 1.0]])
@@ -106,7 +106,7 @@ def test_train_says_how_many_samples_carry_normals(tmp_path, capsys, monkeypatch
     def stop(config, device="cpu", checkpoint=None):
         raise _Built
 
-    monkeypatch.setattr("nassd.train.build_model", stop)     # no training step needed
+    monkeypatch.setattr("nassd.training.loop.build_model", stop)     # no training step needed
     with pytest.warns(UserWarning, match="1 of 3 samples"), pytest.raises(_Built):
         run_cli("train", "--config", config, "--dataset", "demon", "--steps", "1")
     assert "2 of 3 training samples carry normals" in capsys.readouterr().out

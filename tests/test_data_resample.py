@@ -13,7 +13,7 @@ import torch
 from nassd.data.augment import scale_and_crop
 from nassd.data.resample import pad_sample, resize_sample
 from nassd.data.sample import make_sample
-from nassd.datasets import ResizedDataset
+from nassd.data.datasets import ResizedDataset
 
 
 def ramp_sample(height, width):

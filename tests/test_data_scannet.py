@@ -6,7 +6,8 @@ from PIL import Image
 from data_helpers import mean_abs_error, warp_to_reference
 from nassd.data.io import write_png16
 from nassd.data.scannet import ScanNetDataset
-from nassd.data.synthetic import random_intrinsics, random_scene, random_views
+from nassd.data.synthetic.cameras import random_intrinsics
+from nassd.data.synthetic.dataset import random_scene, random_views
 
 H, W = 60, 80
 

@@ -7,8 +7,8 @@ from data_helpers import devkit_d1, mean_abs_error, warp_to_reference
 from nassd.data.io import write_pfm, write_png16
 from nassd.data.kitti import Kitti2015Dataset, read_kitti_calibration
 from nassd.data.sceneflow import SceneFlowDataset
-from nassd.datasets import ResizedDataset
-from nassd.evaluate import evaluate_model
+from nassd.data.datasets import ResizedDataset
+from nassd.evaluation.evaluator import evaluate_model
 from nassd.models.mvdnet import MVDNetOutput
 
 H, W, SHIFT = 40, 64, 4

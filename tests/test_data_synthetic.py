@@ -7,7 +7,7 @@ from nassd.data.demon import DemonDataset
 from nassd.data.geometry import backproject, is_rigid
 from nassd.data.normals import normals_from_depth
 from nassd.data.sample import LABEL_PLANAR, LABEL_TEXTURELESS
-from nassd.data.synthetic import TEXTURE_STYLES, write_synthetic_dataset
+from nassd.data.synthetic.dataset import TEXTURE_STYLES, write_synthetic_dataset
 
 H, W = 120, 160
 

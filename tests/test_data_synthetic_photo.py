@@ -4,7 +4,7 @@ import torch
 
 from data_helpers import warp_to_reference
 from nassd.data.geometry import is_rigid
-from nassd.data.synthetic_photo import LAYOUTS, random_photo_scene, render_sequence
+from nassd.data.synthetic.photo import LAYOUTS, random_photo_scene, render_sequence
 
 
 def test_render_sequence_is_a_posed_path_with_exact_depth():

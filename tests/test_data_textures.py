@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from nassd.data.synthetic import write_synthetic_dataset
-from nassd.data.textures import (PHOTOS, TEXTURE_DIR_ENV, copy_photos, photo_pyramid,
-                                 sample_photo)
+from nassd.data.synthetic.dataset import write_synthetic_dataset
+from nassd.data.synthetic.textures import (PHOTOS, TEXTURE_DIR_ENV, copy_photos, photo_pyramid,
+                                           sample_photo)
 
 
 def test_pyramid_levels_average_two_by_two():

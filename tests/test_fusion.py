@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from nassd.cloud_preview import render_cloud_preview
-from nassd.data.synthetic import random_intrinsics, random_scene, random_views
-from nassd.fusion import check_consistency, fuse_depth_maps
-from nassd.ply import read_ply, write_ply
+from nassd.pictures.cloud_preview import render_cloud_preview
+from nassd.data.synthetic.cameras import random_intrinsics
+from nassd.data.synthetic.dataset import random_scene, random_views
+from nassd.mvs.fusion import check_consistency, fuse_depth_maps
+from nassd.data.ply import read_ply, write_ply
 
 VIEWS, HEIGHT, WIDTH = 4, 61, 81
 

@@ -1,4 +1,4 @@
-"""nassd.models.lean_layers against DPSNet's plain residual blocks and cost head.
+"""nassd.models.lean.layers against DPSNet's plain residual blocks and cost head.
 
 Outputs, the input's and every parameter's gradient, and the BatchNorm state (running
 statistics and the batch counter), in train and eval mode and with BatchNorm's cumulative
@@ -16,9 +16,9 @@ from torch.utils._pytree import tree_leaves
 
 from conftest import noncontiguous
 from model_helpers import randomise_batch_norms
-from nassd.models import chunked
+from nassd.models.lean import chunked
 from nassd.models.cost_volume import CostAggregation, _block
-from nassd.models.lean_layers import cost_head, residual_chain
+from nassd.models.lean.layers import cost_head, residual_chain
 
 
 def make_blocks(C, n, seed, momentum=0.1):

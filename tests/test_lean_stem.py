@@ -1,4 +1,4 @@
-"""nassd.models.lean_stem against NNet's plain stem: ``pools[0](wc0([coords; parts]))``.
+"""nassd.models.lean.stem against NNet's plain stem: ``pools[0](wc0([coords; parts]))``.
 
 Outputs, every part's and parameter's gradient and the BatchNorm state, in float64, train and
 eval mode, chunks of 1, 2 and 3 planes and one chunk, an odd number of planes (the pool's last
@@ -12,9 +12,9 @@ import torch
 from conftest import noncontiguous
 from model_helpers import assert_as_close_as, randomise_batch_norms
 from nassd.models.cost_volume import voxel_coordinate_factors, voxel_coordinates
-from nassd.models.lean_stem import nnet_stem
+from nassd.models.lean.stem import nnet_stem
 from nassd.models.nnet import NormalHead
-from nassd.models.split_conv import coordinate_conv3d, split_conv3d
+from nassd.models.lean.split_conv import coordinate_conv3d, split_conv3d
 
 
 def _head(C, seed, train, momentum=0.1):

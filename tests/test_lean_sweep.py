@@ -1,4 +1,4 @@
-"""nassd.models.lean_sweep against DPSNet's plain first block over the authors' volume:
+"""nassd.models.lean.sweep against DPSNet's plain first block over the authors' volume:
 ``dres0(plane_sweep_volume(...))`` with the reference ops.
 
 Outputs, the features' and every parameter's gradient and the BatchNorm state, in float64,
@@ -13,10 +13,10 @@ import torch
 import nassd_ext
 from conftest import noncontiguous
 from model_helpers import assert_as_close_as, randomise_batch_norms
-from nassd.models import chunked
+from nassd.models.lean import chunked
 from nassd.models.cost_volume import CostAggregation
-from nassd.models.lean_sweep import sweep_block
-from nassd.models.split_conv import sweep_conv3d
+from nassd.models.lean.sweep import sweep_block
+from nassd.models.lean.split_conv import sweep_conv3d
 from nassd_ext import reference
 from test_plane_sweep_volume import make_case
 

@@ -1,7 +1,7 @@
 """The CSV training log on resume: rows after the checkpoint dropped, an empty file survived."""
 import pytest
 
-from nassd.logging_utils import CsvLog, read_csv_log
+from nassd.runtime.logging_utils import CsvLog, read_csv_log
 
 
 def test_resume_drops_later_rows_and_starts_an_empty_log_afresh(tmp_path):

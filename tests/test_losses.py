@@ -1,4 +1,4 @@
-"""Tests of the NAS losses (nassd.losses): terms, weights, masks, stage 2, ops switch, errors.
+"""Tests of the NAS losses (nassd.training.losses): terms, weights, masks, stage 2, ops switch, errors.
 
 ``test_consistency_fused_matches_reference`` runs the nassd_ext depth_normal_consistency CPU
 kernel; everything else runs on the pure-torch reference.
@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 import nassd_ext
 from model_helpers import intrinsics
-from nassd.losses import NASLoss, depth_mask, masked_smooth_l1
+from nassd.training.losses import NASLoss, depth_mask, masked_smooth_l1
 from nassd.models import MVDNetOutput
 
 B, H, W = 2, 12, 16

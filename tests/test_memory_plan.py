@@ -1,11 +1,12 @@
-"""nassd.memory_plan: the traced peak of live tensors, and the checkpointing choice from it."""
+"""nassd.training.memory_plan: the traced peak of live tensors, and the checkpointing choice from it."""
 import torch
 
 import nassd_ext
 from cli_helpers import tiny_config
-from nassd import memory_plan
-from nassd.memory_plan import (MARGIN, PER_PARAMETER, RESERVE, LiveStorages, plan_checkpointing,
-                               slice_net_working_set, traced_step_peak)
+from nassd.training import memory_plan
+from nassd.training.memory_plan import (MARGIN, PER_PARAMETER, RESERVE, LiveStorages,
+                                        plan_checkpointing, slice_net_working_set,
+                                        traced_step_peak)
 from nassd.models import NASModel
 
 
@@ -75,9 +76,9 @@ def test_trainer_plans_on_cuda_only_and_traces_the_samples_own_size(tmp_path, mo
                                                                     capsys):
     from types import SimpleNamespace
 
-    from nassd import train as train_module
-    from nassd.distributed import DistContext
-    from nassd.memory_plan import Plan
+    from nassd.training import loop as train_module
+    from nassd.runtime.distributed import DistContext
+    from nassd.training.memory_plan import Plan
 
     asked = []
 

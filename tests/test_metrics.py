@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from data_helpers import devkit_d1
-from nassd.evaluate import score_sample
-from nassd.metrics import (AngleHistogram, MetricAggregator, depth_metrics, disparity_metrics,
-                           normal_angles, normal_metrics)
+from nassd.evaluation.evaluator import score_sample
+from nassd.evaluation.metrics import (AngleHistogram, MetricAggregator, depth_metrics,
+                                      disparity_metrics, normal_angles, normal_metrics)
 
 LN2, LN43 = math.log(2.0), math.log(4.0 / 3.0)
 
@@ -154,7 +154,7 @@ def test_disparity_is_scored_at_every_valid_pixel_whatever_its_depth():
 
 def test_max_depth_scores_dpsnets_protocol():
     from nassd.cli import build_parser
-    from nassd.evaluate import depth_protocol
+    from nassd.evaluation.evaluator import depth_protocol
 
     parse = lambda *a: build_parser().parse_args(["evaluate", "--checkpoint", "c.pt", *a])
     assert parse().max_depth is None and parse("--max-depth").max_depth == 10.0

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from model_helpers import TINY, intrinsics, plane_scene, random_inputs, single_thread, tiny_mvdnet
-from nassd.losses import NASLoss
+from nassd.training.losses import NASLoss
 from nassd.models import (ConsistencyModule, MVDNet, NASModel, NormalHead, plane_depths,
                           soft_argmin_depth, upsample_to_image, voxel_coordinates)
 

@@ -1,6 +1,6 @@
 """The efficient formulation of MVDNet computes the authors' function.
 
-The split convolutions (nassd.models.split_conv) against ``F.conv3d`` of the concatenated
+The split convolutions (nassd.models.lean.split_conv) against ``F.conv3d`` of the concatenated
 volume they avoid, and the whole model (``efficient=True``, fused ops, checkpointing) against the
 authors' formulation (reference ops, no checkpointing) in float64: outputs, every parameter's
 gradient and the BatchNorm running statistics, in train and eval mode, with and without NNet,
@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from conftest import TOL, noncontiguous
 from model_helpers import random_inputs, single_thread, tiny_mvdnet
 from nassd.models import voxel_coordinates
-from nassd.models.split_conv import coordinate_conv3d, split_conv3d, sweep_conv3d
+from nassd.models.lean.split_conv import coordinate_conv3d, split_conv3d, sweep_conv3d
 
 _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
 F64 = TOL[torch.float64]

@@ -9,11 +9,12 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from nassd.pictures import (DEPTH_CMAP, DPI, ERROR_CMAP, MASKED, PROBABILITY_CMAP, depth_panel,
-                            error_panel, map_figure, normal_colors, normal_legend, normal_panel,
-                            prediction_figure, probability_panel, save_figure, summary_figure)
-from nassd.viz import (distributions_figure, nnet_slices_figure, offsets_figure,
-                       probability_row_figure)
+from nassd.pictures.figures import (DEPTH_CMAP, DPI, ERROR_CMAP, MASKED, PROBABILITY_CMAP,
+                                    depth_panel, error_panel, map_figure, normal_colors,
+                                    normal_legend, normal_panel, prediction_figure,
+                                    probability_panel, save_figure, summary_figure)
+from nassd.pictures.inside import (distributions_figure, nnet_slices_figure, offsets_figure,
+                                   probability_row_figure)
 
 MINDEPTH, PLANES = 0.5, 16
 

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from nassd.logging_utils import CsvLog
-from nassd.pictures import DPI, save_figure
-from nassd.plots import memory_vs_resolution, metric_over_steps, study_bars
+from nassd.runtime.logging_utils import CsvLog
+from nassd.pictures.figures import DPI, save_figure
+from nassd.pictures.plots import memory_vs_resolution, metric_over_steps, study_bars
 
 
 def assert_written(fig, path):

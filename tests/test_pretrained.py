@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from cli_helpers import run_cli
-from nassd.checkpoint import load_checkpoint, model_from_checkpoint
+from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.data import DemonDataset
-from nassd.data.synthetic import write_synthetic_dataset
-from nassd.datasets import ResizedDataset
-from nassd.evaluate import evaluate_model
-from nassd.shipped import shipped_model
-from nassd.train import build_model
+from nassd.data.synthetic.dataset import write_synthetic_dataset
+from nassd.data.datasets import ResizedDataset
+from nassd.evaluation.evaluator import evaluate_model
+from nassd.training.shipped import shipped_model
+from nassd.training.loop import build_model
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "nassd_synthetic_bf16.pt"

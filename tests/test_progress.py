@@ -1,12 +1,12 @@
 """The training bar of a time-budgeted run counts seconds of the budget, not unreachable steps."""
 import io
 
-from nassd.progress import TrainProgress
+from nassd.runtime.progress import TrainProgress
 
 
 def test_budgeted_bar_shows_elapsed_of_budget_steps_and_rate(monkeypatch):
     clock = iter([100.0, 103.0, 106.0])
-    monkeypatch.setattr("nassd.progress.time.perf_counter", lambda: next(clock))
+    monkeypatch.setattr("nassd.runtime.progress.time.perf_counter", lambda: next(clock))
     out = io.StringIO()
     bar = TrainProgress(100000, 10, 180.0, enabled=True, file=out)
     bar.update(16, loss="0.5")

@@ -10,15 +10,16 @@ import torch
 from cli_helpers import TINY_MODEL, run_cli
 from model_helpers import single_thread
 from colmap_helpers import write_colmap_model
-from nassd.checkpoint import save_checkpoint
-from nassd.config import config_from_dict
-from nassd.data.colmap import depth_range, is_pinhole_model, read_colmap_model
+from nassd.training.checkpoint import save_checkpoint
+from nassd.training.config import config_from_dict
+from nassd.mvs.colmap import depth_range, is_pinhole_model, read_colmap_model
 from nassd.data.geometry import backproject
 from nassd.data.io import write_rgb
-from nassd.data.synthetic import random_intrinsics, random_scene, random_views
-from nassd.data.synthetic_photo import render_sequence
+from nassd.data.synthetic.cameras import random_intrinsics
+from nassd.data.synthetic.dataset import random_scene, random_views
+from nassd.data.synthetic.photo import render_sequence
 from nassd.models import NASModel
-from nassd.ply import read_ply
+from nassd.data.ply import read_ply
 
 HEIGHT, WIDTH, VIEWS = 36, 52, 4
 
@@ -87,7 +88,7 @@ def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, t
 
 def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, monkeypatch, capsys):
     images, model = posed_photos
-    monkeypatch.setattr("nassd.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
+    monkeypatch.setattr("nassd.training.shipped.SHIPPED_MODEL_PLACES", (tmp_path / "none.pt",))
     assert run_cli("reconstruct", images, tmp_path / "a", "--colmap", model) == 1
     assert "needs --checkpoint" in capsys.readouterr().err
     lonely = tmp_path / "one"

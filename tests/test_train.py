@@ -4,9 +4,9 @@ import torch
 
 from cli_helpers import (depth_in_millimetres, run_cli, tiny_config, write_tiny_config,
                          write_tiny_data)
-from nassd.checkpoint import load_checkpoint
-from nassd.logging_utils import read_csv_log
-from nassd.train import NonFiniteLossError, train
+from nassd.training.checkpoint import load_checkpoint
+from nassd.runtime.logging_utils import read_csv_log
+from nassd.training.loop import NonFiniteLossError, train
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_kill_and_resume_continues_the_same_losses(data_dir, tmp_path):
 
 
 def test_nonfinite_loss_names_step_and_batch(data_dir, tmp_path, monkeypatch):
-    import nassd.train as train_module
+    import nassd.training.loop as train_module
 
     class PoisonedLoss(train_module.NASLoss):
         calls = 0
@@ -148,7 +148,7 @@ def test_no_usable_depth_stops_and_names_the_data_set(data_dir, tmp_path):
 
 def test_skip_nonfinite_skips_a_nan_gradient_and_keeps_the_weights_finite(data_dir, tmp_path,
                                                                          monkeypatch):
-    import nassd.train as train_module
+    import nassd.training.loop as train_module
 
     monkeypatch.setattr(train_module, "NASLoss", poisoned_loss(train_module, nan_gradient,
                                                                 lambda n: n == 2))
@@ -162,7 +162,7 @@ def test_skip_nonfinite_skips_a_nan_gradient_and_keeps_the_weights_finite(data_d
 
 
 def test_consecutive_skips_stop_the_run(data_dir, tmp_path, monkeypatch):
-    import nassd.train as train_module
+    import nassd.training.loop as train_module
 
     nan_loss = lambda terms, output: {**terms, "total": terms["total"] * float("nan")}  # noqa: E731
     monkeypatch.setattr(train_module, "NASLoss", poisoned_loss(train_module, nan_loss,
@@ -191,7 +191,7 @@ def test_nonfinite_weights_are_never_saved(data_dir, tmp_path, monkeypatch):
 
 
 def test_an_error_in_a_data_file_saves_the_last_step(data_dir, tmp_path, monkeypatch):
-    import nassd.train as train_module
+    import nassd.training.loop as train_module
 
     build = train_module.build_dataset
 
@@ -241,7 +241,7 @@ def test_resume_falls_back_past_a_truncated_checkpoint_and_stops_at_the_end(data
 
 
 def test_workers_do_not_change_the_data(data_dir):
-    from nassd.datasets import AugmentedDataset, SampleStream, build_dataset
+    from nassd.data.datasets import AugmentedDataset, SampleStream, build_dataset
 
     # Upscaling crops: torch's bilinear resampling rounds by thread count.
     dataset = AugmentedDataset(build_dataset("synthetic", data_dir), seed=0, crop=(32, 32),
@@ -259,7 +259,7 @@ def test_workers_do_not_change_the_data(data_dir):
 
 def test_channels_last_is_the_cpu_default_and_a_switch(data_dir, tmp_path):
     import torch.nn as nn
-    from nassd.train import build_model
+    from nassd.training.loop import build_model
 
     def layouts(config, device):
         return {m.weight.is_contiguous(memory_format=torch.channels_last_3d)
@@ -273,7 +273,7 @@ def test_channels_last_is_the_cpu_default_and_a_switch(data_dir, tmp_path):
 
 def test_cudnn_benchmark_is_the_gpu_default_and_a_switch(data_dir, tmp_path):
     from nassd.cli import build_parser
-    from nassd.train import config_from_args
+    from nassd.commands.train import config_from_args
 
     config = tiny_config(data_dir, tmp_path)
     assert config.cudnn_benchmark_on("cuda") and not config.cudnn_benchmark_on("cpu")

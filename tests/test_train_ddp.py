@@ -10,9 +10,9 @@ import torch
 import nassd
 import nassd_ext
 from cli_helpers import write_tiny_config, write_tiny_data
-from nassd.config import load_config
-from nassd.logging_utils import read_csv_log
-from nassd.train import train
+from nassd.training.config import load_config
+from nassd.runtime.logging_utils import read_csv_log
+from nassd.training.loop import train
 
 STEPS = 2
 

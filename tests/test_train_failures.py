@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from cli_helpers import write_tiny_config, write_tiny_data
-from nassd.checkpoint import load_checkpoint, step_checkpoints
-from nassd.logging_utils import read_csv_log
+from nassd.training.checkpoint import load_checkpoint, step_checkpoints
+from nassd.runtime.logging_utils import read_csv_log
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "python"),

@@ -13,16 +13,17 @@ import argparse
 import sys
 from typing import Optional, Sequence
 
-from . import __version__
-from .bench_command import add_bench_parser
-from .checkpoint import CheckpointError
-from .data.commands import add_prepare_normals_parser, add_synth_parser
-from .demo import add_demo_parser
-from .evaluate import add_evaluate_parser
-from .infer import add_infer_parser
-from .reconstruct import add_reconstruct_parser
-from .train import NonFiniteLossError, add_train_parser
-from .viz import add_viz_parser
+from nassd import __version__
+from nassd.commands.bench import add_bench_parser
+from nassd.training.checkpoint import CheckpointError
+from nassd.commands.data import add_prepare_normals_parser, add_synth_parser
+from nassd.commands.demo import add_demo_parser
+from nassd.commands.evaluate import add_evaluate_parser
+from nassd.commands.infer import add_infer_parser
+from nassd.commands.reconstruct import add_reconstruct_parser
+from nassd.training.loop import NonFiniteLossError
+from nassd.commands.train import add_train_parser
+from nassd.commands.viz import add_viz_parser
 
 _USER_ERRORS = (FileNotFoundError, NotADirectoryError, ValueError, CheckpointError,
                 NonFiniteLossError)

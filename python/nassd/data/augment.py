@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from .resample import crop_sample, resize_sample
+from nassd.data.resample import crop_sample, resize_sample
 
 
 def scale_and_crop(sample: dict, scale: float, top: int, left: int, size: tuple[int, int]) -> dict:

@@ -28,11 +28,11 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .geometry import relative_pose, to_homogeneous_pose
-from .io import PathLike, read_matrix, read_npy, read_text_rows
-from .normal_files import find_nas_normal, nas_normal_dirs, read_nas_normal
-from .sample import load_image, make_sample
-from .view_selection import points_from_depth, select_source_views
+from nassd.data.geometry import relative_pose, to_homogeneous_pose
+from nassd.data.io import PathLike, read_matrix, read_npy, read_text_rows
+from nassd.data.normal_files import find_nas_normal, nas_normal_dirs, read_nas_normal
+from nassd.data.sample import load_image, make_sample
+from nassd.data.view_selection import points_from_depth, select_source_views
 
 _FRAME = re.compile(r"^(\d+)\.(jpg|png)$")
 

@@ -18,9 +18,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .io import PathLike, read_png16
-from .sample import load_image
-from .stereo import stereo_sample
+from nassd.data.io import PathLike, read_png16
+from nassd.data.sample import load_image
+from nassd.data.stereo import stereo_sample
 
 
 def read_kitti_calibration(path: PathLike) -> tuple[np.ndarray, float]:

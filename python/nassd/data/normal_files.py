@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .geometry import pixel_grid
-from .io import PathLike, read_npy
+from nassd.data.geometry import pixel_grid
+from nassd.data.io import PathLike, read_npy
 
 
 def nas_normal_path(scene_dir: PathLike, frame: str) -> Path:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import backproject, valid_depth
+from nassd.data.geometry import backproject, valid_depth
 
 
 def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, window: int = 7,

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .io import PathLike, read_rgb
+from nassd.data.io import PathLike, read_rgb
 
 LABEL_PLANAR = 1
 LABEL_TEXTURELESS = 2

@@ -20,9 +20,9 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .io import PathLike, read_matrix, read_png16, read_text_rows
-from .sample import load_image, make_sample
-from .view_selection import points_from_depth, select_source_views
+from nassd.data.io import PathLike, read_matrix, read_png16, read_text_rows
+from nassd.data.sample import load_image, make_sample
+from nassd.data.view_selection import points_from_depth, select_source_views
 
 
 def read_scannet_pose(path: PathLike) -> np.ndarray:

@@ -14,9 +14,9 @@ from typing import Callable
 
 import torch
 
-from .io import PathLike, read_pfm
-from .sample import load_image
-from .stereo import stereo_sample
+from nassd.data.io import PathLike, read_pfm
+from nassd.data.sample import load_image
+from nassd.data.stereo import stereo_sample
 
 
 def sceneflow_focal(path: PathLike) -> float:

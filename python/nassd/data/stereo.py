@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .sample import make_sample
+from nassd.data.sample import make_sample
 
 
 def disparity_to_depth(disparity: torch.Tensor, focal: float, baseline: float) -> torch.Tensor:

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from .geometry import backproject, valid_depth
+from nassd.data.geometry import backproject, valid_depth
 
 
 def baseline_angle_weight(theta: torch.Tensor, theta0: float = 5.0, sigma1: float = 1.0,

@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .backend import SliceNet
+from nassd.models.backend import SliceNet
 
 
 class ContextAggregation(nn.Module):

@@ -6,10 +6,10 @@ from typing import Optional, Tuple, Union
 import torch
 import torch.nn as nn
 
-from .backend import checkpointed, compute_dtype, resolve_ops
-from .lean_layers import cost_head, residual_chain
-from .lean_sweep import sweep_block
-from .split_conv import sweep_conv3d
+from nassd.models.backend import checkpointed, compute_dtype, resolve_ops
+from nassd.models.lean.layers import cost_head, residual_chain
+from nassd.models.lean.sweep import sweep_block
+from nassd.models.lean.split_conv import sweep_conv3d
 
 
 def plane_depths(num_planes: int, mindepth: float, batch: int = 1, dtype=torch.float32,
@@ -54,9 +54,9 @@ class CostAggregation(nn.Module):
 
     ``efficient`` computes the same function with fewer volumes: in concat mode the first
     convolution reads the reference features as 2D maps and only the warped source half as a
-    volume (:func:`~nassd.models.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
+    volume (:func:`~nassd.models.lean.split_conv.sweep_conv3d`; the 2C-channel volume never exists);
     under checkpointing dres1..dres4 and ``classify`` run as the layer groups of
-    :mod:`~nassd.models.lean_layers`, which keep nothing of the volume's size between forward
+    :mod:`~nassd.models.lean.layers`, which keep nothing of the volume's size between forward
     and backward (dres0's output is computed again from the sweep for their backward, dres4's
     is kept by the cost head) and free every volume as soon as it is used; and the
     features for NNet are returned as the pair (dres0 output, dres4 output) instead of their

@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .backend import checkpointed
+from nassd.models.backend import checkpointed
 
 
 def convbn(cin: int, cout: int, kernel: int, stride: int, dilation: int = 1) -> nn.Sequential:

@@ -33,12 +33,26 @@ from typing import Dict, List, Optional
 import torch
 import torch.nn as nn
 
-from ..precision import autocast
-from .backend import SliceNet
-from .mvdnet import MVDNetOutput
+from nassd.runtime.precision import autocast
+from nassd.models.backend import SliceNet
+from nassd.models.mvdnet import MVDNetOutput
 
 AMP_CHOICES = ("none", "bf16", "fp16")
 STAGES = ("features", "aggregation", "context", "nnet", "consistency")
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    """The batch with every tensor moved to ``device``."""
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def run_model(model, batch: dict, amp: str = "none", return_probability: bool = False):
+    """The model's output on a collated batch (already on the model's device), no gradients."""
+    device = batch["ref_image"].device
+    with torch.no_grad(), autocast(device, amp):
+        return model(batch["ref_image"], batch["src_images"], batch["K"], batch["src_T_ref"],
+                     return_probability=return_probability)
+
 
 # Depth agreement with the eager float32 model that the fast paths are held to: relative depth
 # difference |z - z_fp32| / z_fp32 over the pixels, (median, 99th percentile). bfloat16 keeps

@@ -7,13 +7,13 @@ from typing import Optional, Sequence, Tuple, Union
 import torch
 import torch.nn as nn
 
-from .backend import OPS, checkpointed, resolve_ops
-from .context import ContextAggregation
-from .cost_volume import CostAggregation, plane_depths, scale_intrinsics
-from .features import SPPFeatureExtractor
-from .inputs import check_mvs_inputs
-from .nnet import AUTHORS_DILATIONS, PAPER_DILATIONS, NormalHead
-from .regression import soft_argmin_depth
+from nassd.models.backend import OPS, checkpointed, resolve_ops
+from nassd.models.context import ContextAggregation
+from nassd.models.cost_volume import CostAggregation, plane_depths, scale_intrinsics
+from nassd.models.features import SPPFeatureExtractor
+from nassd.models.inputs import check_mvs_inputs
+from nassd.models.nnet import AUTHORS_DILATIONS, PAPER_DILATIONS, NormalHead
+from nassd.models.regression import soft_argmin_depth
 
 # Features are at 1/4 of the image (two stride-2 convs).
 FEATURE_STRIDE = 4

@@ -6,8 +6,8 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
-from .consistency import ConsistencyModule
-from .mvdnet import MVDNet, MVDNetOutput
+from nassd.models.consistency import ConsistencyModule
+from nassd.models.mvdnet import MVDNet, MVDNetOutput
 
 
 class NASModel(nn.Module):

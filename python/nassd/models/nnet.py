@@ -7,11 +7,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .backend import SliceNet, checkpointed, compute_dtype, resolve_ops
-from .cost_volume import convbn_3d, voxel_coordinate_factors, voxel_coordinates
-from .lean_stem import nnet_stem
-from .split_conv import coordinate_conv3d, split_conv3d
-from .regression import upsample_to_image
+from nassd.models.backend import SliceNet, checkpointed, compute_dtype, resolve_ops
+from nassd.models.cost_volume import convbn_3d, voxel_coordinate_factors, voxel_coordinates
+from nassd.models.lean.stem import nnet_stem
+from nassd.models.lean.split_conv import coordinate_conv3d, split_conv3d
+from nassd.models.regression import upsample_to_image
 
 PAPER_DILATIONS = (1, 2, 4, 6, 8, 1, 1)
 AUTHORS_DILATIONS = (1, 2, 4, 8, 16, 1, 1)
@@ -36,11 +36,11 @@ class NormalHead(nn.Module):
         ops: ``"fused"`` or ``"reference"``.
         checkpoint: recompute the 3D layers in backward.
         efficient: the same function without the input concatenation: the first convolution
-            is split by input channels (:func:`~nassd.models.split_conv.split_conv3d`) over the
+            is split by input channels (:func:`~nassd.models.lean.split_conv.split_conv3d`) over the
             volume's parts, and the coordinate channels contribute through
-            :func:`~nassd.models.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor;
+            :func:`~nassd.models.lean.split_conv.coordinate_conv3d`, never as a (B,3,D,h,w) tensor;
             under checkpointing ``wc0`` and the first pool are one node whose backward runs
-            through the planes in chunks (:mod:`~nassd.models.lean_stem`), the other pools
+            through the planes in chunks (:mod:`~nassd.models.lean.stem`), the other pools
             segments of their own.
 
     Example:

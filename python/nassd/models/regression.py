@@ -7,7 +7,7 @@ import torch
 
 from nassd_ext.reference import plane_probability, upsample_to_image
 
-from .backend import resolve_ops
+from nassd.models.backend import resolve_ops
 
 __all__ = ["soft_argmin_depth", "upsample_to_image", "plane_probability"]
 

@@ -1,0 +1,102 @@
+"""``nassd train``: the command-line front of :func:`nassd.training.train`.
+
+Settings come from defaults, then ``--config`` (YAML), then ``--set KEY=VALUE``, then the flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
+                                   load_config, parse_set_option, parse_size)
+from nassd.training.loop import train
+
+
+def add_train_parser(subparsers) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "train", help="train a model (stage 1 or 2); torchrun for several processes",
+        description="Train NAS. Settings come from --config (YAML), then --set KEY=VALUE, then "
+                    "the flags below. Run under torchrun --nproc_per_node N for DDP.")
+    parser.add_argument("--config", type=Path, help="YAML configuration file")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any setting, e.g. --set model.feature_base=16")
+    parser.add_argument("--stage", type=int, choices=(1, 2), help="1: MVDNet; 2: + consistency")
+    parser.add_argument("--init-from", help="stage-1 checkpoint that initialises stage 2")
+    parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
+    parser.add_argument("--data-path", help="data set folder")
+    parser.add_argument("--num-sources", type=int, help="source views per sample")
+    parser.add_argument("--require-normals", action="store_true", default=None,
+                        help="make a training sample without a normal file an error")
+    parser.add_argument("--crop", type=parse_size, help="random crop HxW (multiples of 4)")
+    parser.add_argument("--batch-size", type=int, help="samples per process and micro-batch")
+    parser.add_argument("--accumulate", type=int, help="micro-batches per optimizer step")
+    parser.add_argument("--workers", type=int, help="data loader processes")
+    parser.add_argument("--planes", type=int, help="depth hypotheses D (model.num_planes)")
+    parser.add_argument("--mindepth", type=float, help="nearest plane depth (metres)")
+    parser.add_argument("--lr", type=float, help="learning rate (default 2e-4 / 1e-4 by stage)")
+    parser.add_argument("--steps", type=int, help="train until this optimizer step")
+    parser.add_argument("--seed", type=int, help="seed of weights, data order and augmentation")
+    parser.add_argument("--amp", choices=AMP_MODES, help="mixed precision (default none)")
+    parser.add_argument("--ops", choices=("fused", "reference"),
+                        help="nassd_ext kernels (default) or the pure-torch references")
+    parser.add_argument("--checkpoint-activations", action=argparse.BooleanOptionalAction,
+                        default=None, help="recompute activations in backward to save memory "
+                                           "(default: on a GPU where a step would not fit "
+                                           "without it)")
+    parser.add_argument("--efficient", action=argparse.BooleanOptionalAction, default=None,
+                        help="MVDNet's memory-efficient formulation of the same function "
+                             "(default: on a GPU)")
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                        help="store the 3D convolutions' weights channels-last, same values "
+                             "(default: on the CPU)")
+    parser.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=None,
+                        help="let cuDNN time its convolution algorithms per shape and keep the "
+                             "fastest (default: on a GPU)")
+    parser.add_argument("--device", help="auto (default), cpu, cuda, cuda:1, ...")
+    parser.add_argument("--sync-bn", action="store_true", default=None,
+                        help="SyncBatchNorm across DDP processes (CUDA)")
+    parser.add_argument("--out-dir", help="run folder (default runs/nassd)")
+    parser.add_argument("--resume", nargs="?", const="latest", metavar="CHECKPOINT",
+                        help="continue a run: from CHECKPOINT, or the latest one of --out-dir")
+    parser.add_argument("--ckpt-every", type=int, help="steps between checkpoints")
+    parser.add_argument("--keep-last", type=int, help="step checkpoints kept (plus best.pt)")
+    parser.add_argument("--log-every", type=int, help="steps between log rows")
+    parser.add_argument("--val-every", type=int, help="steps between validations (0: never)")
+    parser.add_argument("--skip-nonfinite", action="store_true", default=None,
+                        help="skip a batch whose loss is NaN/inf instead of stopping")
+    parser.add_argument("--time-budget", type=float, help="stop after this many seconds")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_train)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Defaults <- --config <- --set <- flags."""
+    config = load_config(args.config)
+    config = apply_overrides(config, dict(parse_set_option(s) for s in args.set))
+    flags = {
+        "model.stage": args.stage, "init_from": args.init_from, "data.dataset": args.dataset,
+        "data.path": args.data_path, "data.num_sources": args.num_sources,
+        "data.require_normals": args.require_normals,
+        "data.crop": list(args.crop) if args.crop else None, "data.batch_size": args.batch_size,
+        "accumulate": args.accumulate, "data.workers": args.workers,
+        "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
+        "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
+        "checkpoint_activations": args.checkpoint_activations, "efficient": args.efficient,
+        "channels_last": args.channels_last, "cudnn_benchmark": args.cudnn_benchmark,
+        "device": args.device,
+        "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
+        "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
+        "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,
+    }
+    return apply_overrides(config, flags)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    result = train(config_from_args(args), resume=args.resume, progress=not args.no_progress)
+    if result.checkpoint is not None:
+        note = f" ({result.stop_reason})" if result.stop_reason != "steps" else ""
+        print(f"trained to step {result.step}{note}; last checkpoint {result.checkpoint}")
+    # Stopped by a signal: the shell's convention, 128 + the signal number.
+    return 0 if result.signal is None else 128 + result.signal

@@ -1,0 +1,192 @@
+"""The demo (``nassd demo``): synthesise scenes, train a small model briefly, evaluate it, draw pictures.
+
+The whole pipeline in a few minutes on a CPU: it writes random synthetic rooms (exact depth,
+normals and poses), scores the untrained model on the held-out scenes (and on a DeMoN folder
+with ``--demon-dir``), trains a narrow MVDNet for the time budget, scores it again, and writes
+``metrics.json`` (untrained and trained, side by side), ``summary.png`` (one test image: input,
+ground truth, the untrained and the trained prediction, and the metrics table), ``pictures/``
+(per test image: reference, depth, normals, error) and ``viz/`` (the diagnostics of
+``nassd viz``).
+
+The model is the full architecture with small widths (feature_base 8, 32 planes) and a learning
+rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
+
+``--pretrained MODEL`` skips training: it scores a trained model (a checkpoint or an exported
+model, compact_checkpoint.py) against the untrained model of the same configuration, at
+240x320 (the size of the scenes the shipped models are trained on: a training crop keeps their
+focal length, so the crop size is not the image size) and on photographic scenes unless
+``--size`` / ``--textures`` say otherwise, and draws its pictures — what a trained model does, in seconds to a minute.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from nassd.data.datasets import ResizedDataset, build_dataset
+from nassd.data.synthetic import write_synthetic_dataset
+from nassd.evaluation.evaluator import (EvalReport, evaluate_model, format_table, picture_writer,
+                                        write_report)
+from nassd.models.inference import run_model, to_device
+from nassd.pictures.figures import save_figure, summary_figure
+from nassd.pictures.inside import draw_all
+from nassd.runtime.distributed import choose_device
+from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
+from nassd.training.config import TrainConfig, apply_overrides, config_from_dict
+from nassd.training.loop import build_model, train
+from nassd.training.shipped import checkpoint_or_shipped
+
+DEMO_MODEL = {"model.num_planes": 32, "model.mindepth": 0.5, "model.feature_channels": 16,
+              "model.feature_base": 8, "model.feature_blocks": [1, 1, 1, 1],
+              "model.volume_channels": 8, "model.context_widths": [16] * 6,
+              "model.nnet_channels": 8, "model.nnet_widths": [16] * 6}
+# Metrics printed for the untrained and the trained model.
+SHOWN = ("abs_rel", "abs_diff", "rmse", "delta_1_25", "normal_mean", "normal_pct_30")
+
+
+def demo_config(data_dir: Path, out_dir: Path, steps: int, seed: int, device: str, ops: str,
+                time_budget: Optional[float]) -> TrainConfig:
+    return apply_overrides(TrainConfig(), {
+        **DEMO_MODEL, "data.dataset": "synthetic", "data.path": str(data_dir),
+        "data.num_sources": 2, "data.batch_size": 2, "data.jitter": False, "optim.lr": 1e-3,
+        "steps": steps, "seed": seed, "device": device, "ops": ops, "out_dir": str(out_dir),
+        "log_every": 5, "ckpt_every": max(steps, 1), "keep_last": 1, "time_budget": time_budget})
+
+
+def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int,
+              textures: str = "solid") -> None:
+    """Write the synthetic scenes unless the same ones are already there."""
+    marker = data_dir / "demo_data.json"
+    wanted = {"scenes": scenes, "size": list(size), "seed": seed, "views": 3,
+              "textures": textures}
+    if marker.is_file() and json.loads(marker.read_text()) == wanted:
+        return
+    write_synthetic_dataset(data_dir, scenes, 3, size[0], size[1], seed, test_fraction=0.25,
+                            textures=textures)
+    marker.write_text(json.dumps(wanted))
+
+
+def comparison(untrained: dict[str, EvalReport], trained: dict[str, EvalReport]) -> str:
+    """Untrained vs trained side by side, per data set."""
+    results = {}
+    for name in trained:
+        results[f"{name} untrained"] = untrained[name].summary.get("all", {})
+        results[f"{name} trained"] = trained[name].summary.get("all", {})
+    return format_table(results, SHOWN, "model")
+
+
+def improved(before: dict, after: dict) -> bool:
+    """Whether the trained depth is better than the untrained one on Abs Rel."""
+    return after.get("abs_rel", float("inf")) < before.get("abs_rel", float("inf"))
+
+
+def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, scenes: int = 24,
+         size: Optional[tuple[int, int]] = None, textures: Optional[str] = None,
+         pretrained=None, demon_dir: Optional[Path] = None, pictures: int = 4,
+         figure_format: str = "png", seed: int = 0, device: str = "auto", ops: str = "fused",
+         progress: bool = True) -> dict:
+    """The demo of the module docstring, into ``out_dir``; returns what ``metrics.json`` holds
+    besides the results (steps, seconds, whether the trained model is better, checkpoint).
+
+    ``pretrained``: None trains a model; True scores the shipped model; a path scores that
+    checkpoint or exported model.
+    """
+    start = time.perf_counter()
+    device_name = device
+    if pretrained is not None:
+        pretrained_path = checkpoint_or_shipped(
+            None if pretrained is True else pretrained, "demo --pretrained")
+        pretrained_ckpt = load_checkpoint(pretrained_path)
+        config = config_from_dict(pretrained_ckpt["config"], f"{pretrained_path}: config")
+        size = size or (240, 320)
+        textures = textures or "photo"
+        config = apply_overrides(config, {"device": device_name, "ops": ops})
+    else:
+        size, textures = size or (64, 96), textures or "solid"
+    data_dir = out_dir / "data"
+    make_data(data_dir, scenes, size, seed, textures)
+    print(f"synthetic scenes in {data_dir} ({time.perf_counter() - start:.0f} s)")
+    shutil.rmtree(out_dir / "run", ignore_errors=True)  # the demo's own run of last time
+    if pretrained is None:
+        config = demo_config(data_dir, out_dir / "run", steps, seed, device_name,
+                             ops, None)
+    device = choose_device(device_name)
+    mindepth = config.model.mindepth
+    depth_range = (mindepth, mindepth * config.model.num_planes)
+    datasets = {"synthetic": ResizedDataset(build_dataset("synthetic", data_dir, "test", 2),
+                                            tuple(size))}
+    if demon_dir is not None:
+        datasets["demon"] = ResizedDataset(build_dataset("demon", demon_dir, "test", None),
+                                           tuple(size))
+
+    def evaluate_all(model, label: str, draw: bool) -> dict[str, EvalReport]:
+        reports = {}
+        for name, dataset in datasets.items():
+            callback = (picture_writer(out_dir / "pictures", name, pictures,
+                                       figure_format) if draw else None)
+            reports[name] = evaluate_model(model, dataset, device, depth_range, progress=progress,
+                                           desc=f"{label} {name}", on_prediction=callback,
+                                           batch_size=4)
+        return reports
+
+    untrained_model = build_model(config, device).to(device)
+    shown = datasets["synthetic"][0]  # the summary figure's image
+    shown_batch = to_device({k: v[None] for k, v in shown.items()
+                             if isinstance(v, torch.Tensor)}, device)
+    before = run_model(untrained_model.eval(), shown_batch)
+    eval_start = time.perf_counter()
+    untrained = evaluate_all(untrained_model, "untrained", draw=False)
+    eval_seconds = time.perf_counter() - eval_start
+    if pretrained is None:
+        # Keep time for the second evaluation (with pictures) and for loading the checkpoint.
+        budget = budget_seconds - (time.perf_counter() - start) - 1.5 * eval_seconds - 5
+        if budget <= 0:
+            raise ValueError(f"--budget-seconds {budget_seconds:g} leaves no time to train "
+                             f"(evaluation alone takes {eval_seconds:.0f} s)")
+        print(f"training for up to {budget:.0f} s")
+        result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
+        checkpoint, steps = result.checkpoint, result.step
+        model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=ops,
+                                         path=checkpoint)
+    else:
+        checkpoint, steps = pretrained_path, int(pretrained_ckpt["step"])
+        model, _ = model_from_checkpoint(pretrained_ckpt, ops=ops, path=checkpoint)
+    trained = evaluate_all(model.to(device), "trained", draw=True)
+    draw_all(model, shown, out_dir / "viz", device, ops, fmt=figure_format)
+    summary = save_figure(summary_figure(
+        shown, before, run_model(model, shown_batch),
+        {f"{name} {state}": reports[name].summary.get("all", {})
+         for name in trained for state, reports in (("untrained", untrained),
+                                                    ("trained", trained))}),
+        out_dir / "summary", figure_format)
+
+    if pretrained is None:
+        print(f"\ntrained {steps} steps (batch {config.data.batch_size}); "
+              f"first loss {result.losses[0]:.3f}, last {result.losses[-1]:.3f}\n")
+    else:
+        print(f"\npretrained model {checkpoint}: {steps} steps, commit "
+              f"{pretrained_ckpt.get('commit') or 'unknown'}\n")
+    print(comparison(untrained, trained))
+    verdicts = {name: improved(untrained[name].summary.get("all", {}),
+                               trained[name].summary.get("all", {})) for name in trained}
+    for name, better in verdicts.items():
+        print(f"{name}: the trained model is {'better' if better else 'NOT better'} than the "
+              f"untrained one on Abs Rel")
+    summaries = {f"{name}/{state}": reports[name].summary
+                 for name in trained for state, reports in (("untrained", untrained),
+                                                            ("trained", trained))}
+    rows = {f"{name}/trained": trained[name].rows for name in trained}
+    facts = {"steps": steps, "seconds": time.perf_counter() - start, "improved": verdicts,
+             "checkpoint": str(checkpoint), "pretrained": pretrained is not None,
+             "device": str(device)}
+    json_path, _ = write_report(out_dir, summaries, rows, facts)
+    print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
+          f"{out_dir / 'pictures'}; checkpoint: {checkpoint}")
+    print(f"Summary figure (input, ground truth, untrained and trained prediction, metrics): "
+          f"{summary}")
+    return facts
