@@ -18,6 +18,7 @@ import torch
 from .data import (Compose, DemonDataset, Kitti2015Dataset, PhotometricJitter, RandomScaleCrop,
                    ScanNetDataset, SceneFlowDataset)
 from .data.resample import pad_sample, resize_sample
+from .data.scannet_pairs import NASScanNetDataset, nas_pair_list_path
 
 STEREO_DATASETS = ("sceneflow", "kitti")
 
@@ -38,15 +39,19 @@ def demon_scenes(root: Path, split: str) -> list[Path]:
 
 def build_dataset(name: str, path: str | Path, split: str = "train",
                   num_sources: Optional[int] = 2, transform=None,
-                  require_normals: bool = False) -> torch.utils.data.Dataset:
+                  require_normals: bool = False,
+                  normal_decoding: str = "camera") -> torch.utils.data.Dataset:
     """The data set ``name`` (config.DATASETS) at ``path``; a missing path is named in the error.
 
     ``synthetic`` and ``demon`` read the DeMoN layout (``nassd synth`` writes it) with NAS
-    normals where present; ``scannet`` takes a folder of SensReader scene folders;
+    normals where present; ``scannet`` takes a folder of SensReader scene folders, or the NAS
+    release's ``scannet/`` folder when it holds the split's pair list (``new_orders``,
+    :mod:`~nassd.data.scannet_pairs`);
     ``sceneflow`` the root holding ``frames_finalpass`` (``split`` selects ``TRAIN``/``TEST``);
     ``kitti`` the 2015 ``training`` folder. ``require_normals``: every sample must carry
     normals (only the DeMoN-layout readers have any). Each data set's
-    ``samples_with_normals`` says how many do.
+    ``samples_with_normals`` says how many do. ``normal_decoding``: how normal files are decoded
+    (:func:`~nassd.data.normal_files.read_nas_normal`).
     """
     if not str(path):
         raise ValueError(f"dataset {name!r} needs a path (--data-path)")
@@ -56,10 +61,14 @@ def build_dataset(name: str, path: str | Path, split: str = "train",
         raise FileNotFoundError(f"--data-path {root}: no such folder for dataset {name!r}{hint}")
     if name in ("synthetic", "demon"):
         return DemonDataset(demon_scenes(root, split), num_sources=num_sources,
-                            transform=transform, require_normals=require_normals)
+                            transform=transform, require_normals=require_normals,
+                            normal_decoding=normal_decoding)
     if require_normals:
         raise ValueError(f"--require-normals: data set {name!r} has no normal files "
                          "(only the DeMoN layout carries normals)")
+    if name == "scannet" and nas_pair_list_path(root, split).is_file():
+        return NASScanNetDataset(root, split, transform=transform,
+                                 normal_decoding=normal_decoding)
     if name == "scannet":
         scenes = sorted(p for p in root.iterdir() if (p / "color").is_dir())
         if not scenes:

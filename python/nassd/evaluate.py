@@ -14,8 +14,9 @@ Data sets are predicted at their native resolution, padded to multiples of 4
 (:class:`~nassd.datasets.ResizedDataset`), so the scores are those of the original pixel grid
 (KITTI's benchmark protocol); ``--size`` resizes instead and scores the resized grid.
 Aggregation over images: :mod:`nassd.metrics`. Where a sample has region labels, every metric is
-also computed on its planar and its textureless pixels. Results: a printed table,
-``metrics.json`` (per data set and region) and ``per_image.csv``.
+also computed on its planar and its textureless pixels. ``--protocol nas|dpsnet|psmnet``
+scores by the rules of a paper's released code instead (:mod:`nassd.protocols`). Results: a
+printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``.
 With ``--pictures N``, ``pictures/<data set>_NNN.png``: each of the first N images' depth,
 error and normal maps.
 """
@@ -37,8 +38,9 @@ from tqdm import tqdm
 from .config import parse_size
 from .data import LABEL_PLANAR, LABEL_TEXTURELESS
 from .data.geometry import valid_depth
-from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
-                      depth_metrics, disparity_metrics, normal_angles, normal_metrics)
+from . import protocols
+from .metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, depth_metrics, disparity_metrics,
+                      normal_angles, normal_metrics)
 from .pictures import add_format_option, prediction_figure, save_figure
 from .precision import autocast
 from .run_options import add_run_options
@@ -68,7 +70,8 @@ def run_model(model, batch: dict, amp: str = "none", return_probability: bool = 
 
 
 def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: dict,
-                 depth_range: tuple[float, float], stereo: bool = False) -> dict:
+                 depth_range: tuple[float, float], stereo: bool = False,
+                 protocol: "str | protocols.Protocol" = "nassd") -> dict:
     """Per-group metrics of one image: ``{group: (values, angles or None)}``.
 
     Args:
@@ -77,7 +80,13 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
         depth_range: (min, max) ground-truth depths at which depth and normals are scored.
         stereo: also score disparity (S = 1 rectified pair; baseline from ``src_T_ref``), at
             every pixel with valid ground truth.
+        protocol: ``"nassd"`` (the rules above) or a paper's (:mod:`nassd.protocols`), which
+            scores the "all" group only.
     """
+    protocol = protocols.resolve(protocol)
+    if protocol.name != "nassd":
+        values = protocols.score(protocol, depth, normal, sample, depth_range, stereo)
+        return {} if values is None else {"all": (values, None)}
     gt = sample["depth"].float()
     known = valid_depth(gt)
     in_range = known & (gt >= depth_range[0]) & (gt <= depth_range[1])
@@ -106,7 +115,8 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
 def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[float, float],
                    stereo: bool = False, amp: str = "none", max_samples: Optional[int] = None,
                    progress: bool = True, desc: str = "evaluate", on_prediction=None,
-                   batch_size: int = 1) -> EvalReport:
+                   batch_size: int = 1,
+                   protocol: "str | protocols.Protocol" = "nassd") -> EvalReport:
     """Score ``model`` (put in eval mode, on ``device``) on the samples of ``dataset``.
 
     ``batch_size`` > 1 needs samples of one size (e.g. a :class:`~nassd.datasets.ResizedDataset`
@@ -114,12 +124,16 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
     batch is much faster per image than single images.
     ``on_prediction(i, sample, output)`` is called per image (e.g. to write pictures), with the
     output sliced to that image (batch of one).
+    ``protocol``: which pixels are scored and how images are combined (:mod:`nassd.protocols`;
+    ``depth_range`` from :func:`nassd.protocols.depth_range`).
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     if count == 0:
         raise ValueError(f"{desc}: the data set has no samples")
+    protocol = protocols.resolve(protocol, dataset)
+    protocols.check_dataset(protocol, dataset, stereo)
     model.eval()
-    aggregator = MetricAggregator()
+    aggregator = protocols.aggregator(protocol, stereo)
     report = EvalReport()
     start = time.perf_counter()
     with tqdm(total=count, desc=desc, unit="img", disable=not progress, leave=False) as bar:
@@ -137,7 +151,7 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
                 depth = one.final_depth[0].float().cpu()
                 normal = one.final_normal[0].float().cpu() if one.final_normal is not None else None
                 for group, (values, angles) in score_sample(depth, normal, sample, depth_range,
-                                                            stereo).items():
+                                                            stereo, protocol).items():
                     aggregator.add(group, values, angles)
                     report.rows.append({"image": i, "region": group, **values})
                 if on_prediction is not None:
@@ -240,6 +254,10 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="score depth with DPSNet's protocol, mindepth <= z* <= METRES "
                              "(10 m if no value is given; default: the sweep range "
                              "[mindepth, D * mindepth])")
+    parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="nassd",
+                        help="whose rules decide the pixels scored and how images are combined: "
+                             "nassd (default; README, Evaluation protocols) or the released "
+                             "code of NAS, DPSNet or PSMNet, quirks included")
     parser.add_argument("--max-samples", type=int, help="evaluate at most this many per data set")
     parser.add_argument("--batch-size", type=int, default=1,
                         help="images per forward pass (> 1 needs --size)")
@@ -258,11 +276,7 @@ def depth_protocol(mindepth: float, num_planes: int,
                    max_depth: Optional[float] = None) -> tuple[float, float]:
     """The ground-truth depths scored: the sweep range ``[mindepth, D * mindepth]``, or with
     ``max_depth`` DPSNet's ``[mindepth, max_depth]``."""
-    if max_depth is None:
-        return mindepth, mindepth * num_planes
-    if not max_depth > mindepth:
-        raise ValueError(f"--max-depth must exceed the model's mindepth {mindepth}, got {max_depth}")
-    return mindepth, max_depth
+    return protocols.depth_range("nassd", mindepth, num_planes, max_depth)
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -284,15 +298,17 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
         model = fast_inference(model, device)
     data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
-    depth_range = depth_protocol(config.model.mindepth, config.model.num_planes, args.max_depth)
+    depth_range = protocols.depth_range(args.protocol, config.model.mindepth,
+                                        config.model.num_planes, args.max_depth)
     summaries, rows = {}, {}
     for name, path in data:
         label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
-        dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources),
-                                 args.size)
+        dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources,
+                                               normal_decoding=protocols.normal_decoding(
+                                                   args.protocol)), args.size)
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size,
+                                batch_size=args.batch_size, protocol=args.protocol,
                                 on_prediction=picture_writer(args.out_dir / "pictures", label,
                                                              args.pictures, args.figure_format))
         if not report.summary.get("all", {}).get("images"):
@@ -307,7 +323,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(checkpoint), "step": int(ckpt["step"]),
-        "depth_range": list(depth_range),
-        "depth_protocol": "sweep range" if args.max_depth is None else "dpsnet"})
+        "depth_range": list(depth_range), "protocol": args.protocol,
+        "depth_protocol": "sweep range" if args.max_depth is None and args.protocol != "dpsnet"
+        else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")
     return 0

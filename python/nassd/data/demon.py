@@ -30,7 +30,7 @@ import torch
 
 from .geometry import relative_pose, to_homogeneous_pose
 from .io import PathLike, read_matrix, read_npy, read_text_rows
-from .normal_files import find_nas_normal, nas_normal_dirs, read_nas_normal
+from .normal_files import NORMAL_DECODINGS, find_nas_normal, nas_normal_dirs, read_nas_normal
 from .sample import load_image, make_sample
 from .view_selection import points_from_depth, select_source_views
 
@@ -92,6 +92,8 @@ class DemonDataset(torch.utils.data.Dataset):
             skipped with a warning.
         transform: called on each sample dict (e.g. augment.RandomScaleCrop).
         require_normals: make a sample without a normal file an error (below).
+        normal_decoding: how normal files are decoded, ``"camera"`` (facing the camera, the
+            default) or ``"nas"`` (the NAS release's loader; :func:`read_nas_normal`).
 
     Frames with a non-finite pose are skipped with a warning, as references and as sources.
 
@@ -105,7 +107,11 @@ class DemonDataset(torch.utils.data.Dataset):
 
     def __init__(self, source: PathLike | Sequence[PathLike], split: str = "train",
                  num_sources: int | None = None, transform: Callable[[dict], dict] | None = None,
-                 require_normals: bool = False):
+                 require_normals: bool = False, normal_decoding: str = "camera"):
+        if normal_decoding not in NORMAL_DECODINGS:
+            raise ValueError(f"normal_decoding must be one of {', '.join(NORMAL_DECODINGS)}, "
+                             f"got {normal_decoding!r}")
+        self.normal_decoding = normal_decoding
         if isinstance(source, (str, Path)):
             scene_dirs = scene_list(source, split)
         else:
@@ -192,7 +198,7 @@ class DemonDataset(torch.utils.data.Dataset):
         with normals, so that every sample of a batch has the key."""
         path = self.normal_files[index]
         if path is not None:
-            return read_nas_normal(path, K, size)
+            return read_nas_normal(path, K, size, self.normal_decoding)
         return torch.zeros(3, *size) if self.samples_with_normals else None
 
     @staticmethod

@@ -21,6 +21,8 @@ import torch
 from .geometry import pixel_grid
 from .io import PathLike, read_npy
 
+NORMAL_DECODINGS = ("camera", "nas")
+
 
 def nas_normal_path(scene_dir: PathLike, frame: str) -> Path:
     """``<root>/new_normals/<scene>/<frame>_normal.npy`` for ``scene_dir = <root>/<scene>``:
@@ -56,20 +58,35 @@ def write_nas_normal(path: PathLike, normal: torch.Tensor) -> None:
     np.save(path, encoded)
 
 
-def read_nas_normal(path: PathLike, K: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+def read_nas_normal(path: PathLike, K: torch.Tensor, size: tuple[int, int],
+                    decoding: str = "camera") -> torch.Tensor:
     """Read a NAS normal file as a (3, H, W) float32 map facing the camera, 0 where unknown.
 
     Args:
         path: the ``_normal.npy`` file.
         K: (3, 3) intrinsics of the view (for the viewing rays).
         size: the expected (H, W); a file of another shape is an error.
+        decoding: ``"camera"`` (the default, above) or ``"nas"``, the release loader's
+            ``1 - 2 x`` with ``n_z = -|n_z|`` (module docstring).
     """
+    if decoding not in NORMAL_DECODINGS:
+        raise ValueError(f"normal decoding must be one of {', '.join(NORMAL_DECODINGS)}, "
+                         f"got {decoding!r}")
     encoded = read_npy(path, ndim=3)
     if encoded.shape != (*size, 3):
         raise ValueError(f"{path}: expected a normal map of shape {(*size, 3)}, got {encoded.shape}")
+    if decoding == "nas":
+        return _nas_decoding(encoded)
     normal = torch.from_numpy(encoded.astype(np.float32)).permute(2, 0, 1) * 2.0 - 1.0
     length = normal.norm(dim=0, keepdim=True)
     known = torch.isfinite(length) & ((length - 1.0).abs() < 0.1)
     normal = torch.where(known, normal / length.clamp(min=1e-6), torch.zeros_like(normal))
     rays = torch.linalg.solve(K.float(), pixel_grid(*size).reshape(3, -1)).reshape(3, *size)
     return torch.where((normal * rays).sum(0, keepdim=True) > 0, -normal, normal)
+
+
+def _nas_decoding(encoded: np.ndarray) -> torch.Tensor:
+    """NAS data_loader.py: ``gt = 1 - 2 x``, then ``gt[..., 2] = -|gt[..., 2]|``, as (3, H, W)."""
+    normal = 1.0 - 2.0 * torch.from_numpy(encoded.astype(np.float32)).permute(2, 0, 1)
+    normal[2] = -normal[2].abs()
+    return torch.where(torch.isfinite(normal).all(0, keepdim=True), normal, 0.0)
