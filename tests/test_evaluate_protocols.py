@@ -448,7 +448,7 @@ def test_protocol_errors(tmp_path):
         protocols.depth_range("nas", 0.5, 64, 10.0)
 
 
-def test_evaluate_command_records_the_protocol(tmp_path):
+def test_evaluate_command_records_the_protocol(tmp_path, capsys):
     config = config_from_dict({"model": TINY_MODEL})
     torch.manual_seed(0)
     model = NASModel.build(**config.model.build_kwargs())
@@ -467,3 +467,8 @@ def test_evaluate_command_records_the_protocol(tmp_path):
     nassd = json.loads((tmp_path / "nassd" / "metrics.json").read_text())["results"]["demon"]["all"]
     dpsnet = json.loads((tmp_path / "dpsnet" / "metrics.json").read_text())["results"]["demon"]["all"]
     assert "abs_inv" in nassd and "abs_inv" not in dpsnet
+    # Both ranges hold every depth: DPSNet's divisor alone makes it 2/3 of the mean.
+    assert dpsnet["abs_rel"] == pytest.approx(nassd["abs_rel"] * 2 / 3, rel=1e-9)
+    assert run_cli("evaluate", "--checkpoint", checkpoint, "--data", f"demon={tmp_path / 'data'}",
+                   "--out-dir", tmp_path / "bad", "--protocol", "nas", "--max-depth", "5") == 1
+    assert "--max-depth: protocol 'nas' scores the sweep range" in capsys.readouterr().err

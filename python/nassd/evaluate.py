@@ -71,7 +71,7 @@ def run_model(model, batch: dict, amp: str = "none", return_probability: bool = 
 
 def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: dict,
                  depth_range: tuple[float, float], stereo: bool = False,
-                 protocol: "str | protocols.Protocol" = "nassd") -> dict:
+                 protocol: str | protocols.Protocol = "nassd") -> dict:
     """Per-group metrics of one image: ``{group: (values, angles or None)}``.
 
     Args:
@@ -116,7 +116,7 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
                    stereo: bool = False, amp: str = "none", max_samples: Optional[int] = None,
                    progress: bool = True, desc: str = "evaluate", on_prediction=None,
                    batch_size: int = 1,
-                   protocol: "str | protocols.Protocol" = "nassd") -> EvalReport:
+                   protocol: str | protocols.Protocol = "nassd") -> EvalReport:
     """Score ``model`` (put in eval mode, on ``device``) on the samples of ``dataset``.
 
     ``batch_size`` > 1 needs samples of one size (e.g. a :class:`~nassd.datasets.ResizedDataset`

@@ -108,18 +108,18 @@ def check_dataset(protocol: Protocol, dataset, stereo: bool) -> None:
                          "(sceneflow, kitti)")
     for d in _wrapped(dataset):
         decoding = getattr(d, "normal_decoding", None)
-        if decoding is not None and getattr(d, "samples_with_normals", 0):
-            if decoding != normal_decoding(protocol) and protocol.name in ("nassd", "nas"):
-                raise ValueError(f"--protocol {protocol.name} reads normal files with "
-                                 f"normal_decoding={normal_decoding(protocol)!r}, the data set "
-                                 f"decodes {decoding!r}: build it with that decoding")
+        if (protocol.name in ("nassd", "nas") and getattr(d, "samples_with_normals", 0)
+                and decoding not in (None, normal_decoding(protocol))):
+            raise ValueError(f"--protocol {protocol.name} reads normal files with "
+                             f"normal_decoding={normal_decoding(protocol)!r}, the data set "
+                             f"decodes {decoding!r}: build it with that decoding")
 
 
 def score(protocol: Protocol, depth: torch.Tensor, normal: Optional[torch.Tensor], sample: dict,
-          range_: tuple[float, float], stereo: bool) -> Optional[dict]:
+          depth_range: tuple[float, float], stereo: bool) -> Optional[dict]:
     """One image's values under a paper protocol, or None when the protocol skips the image.
 
-    Args as :func:`nassd.evaluate.score_sample`; ``range_`` from :func:`depth_range`.
+    Args as :func:`nassd.evaluate.score_sample` (``depth_range`` from the function of that name).
     """
     gt = sample["depth"].float()
     known = valid_depth(gt)
@@ -134,16 +134,16 @@ def score(protocol: Protocol, depth: torch.Tensor, normal: Optional[torch.Tensor
             mask = known & (gt_d < PSMNET_MAX_DISPARITY)
             values = {"disparity_pixels": int(mask.sum())}
             if mask.any():
-                values["epe"] = float((pred_d - gt_d)[mask].double().abs().mean())
+                values["epe"] = float((pred_d - gt_d)[mask].abs().mean())
             return values
         k = float(sample["K"][0, 0]) / NAS_SCENEFLOW_FOCAL
         mask = known & (gt >= NAS_SCENEFLOW_MINDEPTH * k) & (
             gt <= NAS_SCENEFLOW_LEVELS * NAS_SCENEFLOW_MINDEPTH * k)
         if not mask.any():
             return None
-        values = {"epe": float((pred_d - gt_d)[mask].double().abs().mean())}
+        values = {"epe": float((pred_d - gt_d)[mask].abs().mean())}
     else:
-        mask = known & (gt >= range_[0]) & (gt <= range_[1])
+        mask = known & (gt >= depth_range[0]) & (gt <= depth_range[1])
         if protocol.name == "psmnet" or not mask.any():
             return None
         values = {k: v for k, v in depth_metrics(depth.float(), gt, mask).items()

@@ -47,9 +47,9 @@ def read_nas_pair_list(path: PathLike) -> list[tuple[str, str, str]]:
         raise FileNotFoundError(f"no such pair list: {path}")
     rows = []
     for number, line in enumerate(path.read_text().splitlines(), 1):
-        fields = line.split(" ")
         if not line.strip():
             continue
+        fields = line.split(" ")
         if len(fields) < 2 or len(fields[0]) < 12 or not fields[1]:
             raise ValueError(f"{path}:{number}: expected './<scene>/' + a 4-character frame "
                              f"+ 5 characters, a space and the source frame, got {line!r}")
