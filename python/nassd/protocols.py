@@ -21,6 +21,10 @@ set beside that paper's tables; each reports only the metrics its code computes:
   pooled over the pixels of each test batch of 8 images (a batch without one counts 0), then
   averaged over the batches.
 
+NAS's decoding expects the release's sign, ``1 - 2 x`` the normal; the files nassd writes
+(``nassd synth``, ``prepare-normals``) store ``(n + 1) / 2`` of the camera-facing normal, which
+that decoding reads as ``(-n_x, -n_y, -|n_z|)``, as NAS's own loader would.
+
 KITTI stays uncapped in every protocol: ``nas`` and ``psmnet`` score it by nassd's disparity
 rule (every valid pixel, D1 pooled as the devkit does). Angles and means are computed in
 float64 (the papers' code runs in float32).
@@ -35,6 +39,7 @@ from typing import Optional, Union
 import torch
 
 from .data.geometry import valid_depth
+from .data.sceneflow import SceneFlowDataset
 from .metrics import MetricAggregator, depth_metrics, disparity_metrics
 
 PROTOCOLS = ("nassd", "nas", "dpsnet", "psmnet")
@@ -72,8 +77,6 @@ def resolve(protocol: Union[str, Protocol], dataset=None) -> Protocol:
     :class:`~nassd.data.SceneFlowDataset`, possibly wrapped, e.g. in a ResizedDataset)."""
     if isinstance(protocol, Protocol):
         return protocol
-    from .data.sceneflow import SceneFlowDataset
-
     return Protocol(check_protocol(protocol),
                     any(isinstance(d, SceneFlowDataset) for d in _wrapped(dataset)))
 
