@@ -251,9 +251,9 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="resize inputs to HxW (multiples of 4) and score the resized grid "
                              "(default: native resolution, padded to multiples of 4)")
     parser.add_argument("--max-depth", type=float, nargs="?", const=10.0, metavar="METRES",
-                        help="score depth with DPSNet's protocol, mindepth <= z* <= METRES "
+                        help="score depth at mindepth <= z* <= METRES, DPSNet's mask "
                              "(10 m if no value is given; default: the sweep range "
-                             "[mindepth, D * mindepth])")
+                             "[mindepth, D * mindepth]; --protocol dpsnet adds its N + 1 mean)")
     parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="nassd",
                         help="whose rules decide the pixels scored and how images are combined: "
                              "nassd (default; README, Evaluation protocols) or the released "
