@@ -9,8 +9,9 @@ import argparse
 from pathlib import Path
 
 from nassd.commands.options import add_run_options
-from nassd.evaluation.evaluator import (depth_protocol, evaluate_model, flatten, format_report,
-                                        picture_writer, write_report)
+from nassd.evaluation import protocols
+from nassd.evaluation.evaluator import (evaluate_model, flatten, format_report, picture_writer,
+                                        write_report)
 from nassd.pictures.figures import add_format_option
 from nassd.training.config import parse_size
 
@@ -45,9 +46,13 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="resize inputs to HxW (multiples of 4) and score the resized grid "
                              "(default: native resolution, padded to multiples of 4)")
     parser.add_argument("--max-depth", type=float, nargs="?", const=10.0, metavar="METRES",
-                        help="score depth with DPSNet's protocol, mindepth <= z* <= METRES "
+                        help="score depth at mindepth <= z* <= METRES, DPSNet's mask "
                              "(10 m if no value is given; default: the sweep range "
-                             "[mindepth, D * mindepth])")
+                             "[mindepth, D * mindepth]; --protocol dpsnet adds its N + 1 mean)")
+    parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="nassd",
+                        help="whose rules decide the pixels scored and how images are combined: "
+                             "nassd (default; README, Evaluation protocols) or the released "
+                             "code of NAS, DPSNet or PSMNet, quirks included")
     parser.add_argument("--max-samples", type=int, help="evaluate at most this many per data set")
     parser.add_argument("--batch-size", type=int, default=1,
                         help="images per forward pass (> 1 needs --size)")
@@ -81,15 +86,17 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
         model = fast_inference(model, device)
     data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
-    depth_range = depth_protocol(config.model.mindepth, config.model.num_planes, args.max_depth)
+    depth_range = protocols.depth_range(args.protocol, config.model.mindepth,
+                                        config.model.num_planes, args.max_depth)
     summaries, rows = {}, {}
     for name, path in data:
         label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
-        dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources),
-                                 args.size)
+        dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources,
+                                               normal_decoding=protocols.normal_decoding(
+                                                   args.protocol)), args.size)
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size,
+                                batch_size=args.batch_size, protocol=args.protocol,
                                 on_prediction=picture_writer(args.out_dir / "pictures", label,
                                                              args.pictures, args.figure_format))
         if not report.summary.get("all", {}).get("images"):
@@ -104,7 +111,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(checkpoint), "step": int(ckpt["step"]),
-        "depth_range": list(depth_range),
-        "depth_protocol": "sweep range" if args.max_depth is None else "dpsnet"})
+        "depth_range": list(depth_range), "protocol": args.protocol,
+        "depth_protocol": "sweep range" if args.max_depth is None and args.protocol != "dpsnet"
+        else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")
     return 0

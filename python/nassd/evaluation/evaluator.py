@@ -13,9 +13,10 @@ Which pixels each metric scores, per image:
 Data sets are predicted at their native resolution, padded to multiples of 4
 (:class:`~nassd.data.datasets.ResizedDataset`), so the scores are those of the original pixel grid
 (KITTI's benchmark protocol); ``--size`` resizes instead and scores the resized grid.
-Aggregation over images: :mod:`nassd.evaluation.metrics`. Where a sample has region labels, every metric is
-also computed on its planar and its textureless pixels. Results: a printed table,
-``metrics.json`` (per data set and region) and ``per_image.csv``.
+Aggregation over images: :mod:`nassd.evaluation.metrics`. Where a sample has region labels, every
+metric is also computed on its planar and its textureless pixels. ``--protocol nas|dpsnet|psmnet``
+scores by the rules of a paper's released code instead (:mod:`nassd.evaluation.protocols`).
+Results: a printed table, ``metrics.json`` (per data set and region) and ``per_image.csv``.
 With ``--pictures N``, ``pictures/<data set>_NNN.png``: each of the first N images' depth,
 error and normal maps.
 """
@@ -35,9 +36,9 @@ from tqdm import tqdm
 
 from nassd.data import LABEL_PLANAR, LABEL_TEXTURELESS
 from nassd.data.geometry import valid_depth
-from nassd.evaluation.metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, MetricAggregator,
-                                      depth_metrics, disparity_metrics, normal_angles,
-                                      normal_metrics)
+from nassd.evaluation import protocols
+from nassd.evaluation.metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, depth_metrics,
+                                      disparity_metrics, normal_angles, normal_metrics)
 from nassd.models.inference import run_model, to_device
 from nassd.pictures.figures import prediction_figure, save_figure
 
@@ -54,7 +55,8 @@ class EvalReport:
 
 
 def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: dict,
-                 depth_range: tuple[float, float], stereo: bool = False) -> dict:
+                 depth_range: tuple[float, float], stereo: bool = False,
+                 protocol: str | protocols.Protocol = "nassd") -> dict:
     """Per-group metrics of one image: ``{group: (values, angles or None)}``.
 
     Args:
@@ -63,7 +65,13 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
         depth_range: (min, max) ground-truth depths at which depth and normals are scored.
         stereo: also score disparity (S = 1 rectified pair; baseline from ``src_T_ref``), at
             every pixel with valid ground truth.
+        protocol: ``"nassd"`` (the rules above) or a paper's (:mod:`nassd.evaluation.protocols`), which
+            scores the "all" group only.
     """
+    protocol = protocols.resolve(protocol)
+    if protocol.name != "nassd":
+        values = protocols.score(protocol, depth, normal, sample, depth_range, stereo)
+        return {} if values is None else {"all": (values, None)}
     gt = sample["depth"].float()
     known = valid_depth(gt)
     in_range = known & (gt >= depth_range[0]) & (gt <= depth_range[1])
@@ -92,7 +100,8 @@ def score_sample(depth: torch.Tensor, normal: Optional[torch.Tensor], sample: di
 def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[float, float],
                    stereo: bool = False, amp: str = "none", max_samples: Optional[int] = None,
                    progress: bool = True, desc: str = "evaluate", on_prediction=None,
-                   batch_size: int = 1) -> EvalReport:
+                   batch_size: int = 1,
+                   protocol: str | protocols.Protocol = "nassd") -> EvalReport:
     """Score ``model`` (put in eval mode, on ``device``) on the samples of ``dataset``.
 
     ``batch_size`` > 1 needs samples of one size (e.g. a :class:`~nassd.data.datasets.ResizedDataset`
@@ -100,12 +109,16 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
     batch is much faster per image than single images.
     ``on_prediction(i, sample, output)`` is called per image (e.g. to write pictures), with the
     output sliced to that image (batch of one).
+    ``protocol``: which pixels are scored and how images are combined (:mod:`nassd.evaluation.protocols`;
+    ``depth_range`` from :func:`nassd.evaluation.protocols.depth_range`).
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     if count == 0:
         raise ValueError(f"{desc}: the data set has no samples")
+    protocol = protocols.resolve(protocol, dataset)
+    protocols.check_dataset(protocol, dataset, stereo)
     model.eval()
-    aggregator = MetricAggregator()
+    aggregator = protocols.aggregator(protocol, stereo)
     report = EvalReport()
     start = time.perf_counter()
     with tqdm(total=count, desc=desc, unit="img", disable=not progress, leave=False) as bar:
@@ -123,7 +136,7 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
                 depth = one.final_depth[0].float().cpu()
                 normal = one.final_normal[0].float().cpu() if one.final_normal is not None else None
                 for group, (values, angles) in score_sample(depth, normal, sample, depth_range,
-                                                            stereo).items():
+                                                            stereo, protocol).items():
                     aggregator.add(group, values, angles)
                     report.rows.append({"image": i, "region": group, **values})
                 if on_prediction is not None:
@@ -197,8 +210,4 @@ def depth_protocol(mindepth: float, num_planes: int,
                    max_depth: Optional[float] = None) -> tuple[float, float]:
     """The ground-truth depths scored: the sweep range ``[mindepth, D * mindepth]``, or with
     ``max_depth`` DPSNet's ``[mindepth, max_depth]``."""
-    if max_depth is None:
-        return mindepth, mindepth * num_planes
-    if not max_depth > mindepth:
-        raise ValueError(f"--max-depth must exceed the model's mindepth {mindepth}, got {max_depth}")
-    return mindepth, max_depth
+    return protocols.depth_range("nassd", mindepth, num_planes, max_depth)
