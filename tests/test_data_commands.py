@@ -52,3 +52,18 @@ def test_synth_photo_textures_match_the_library(tmp_path):
     for name in ("0000.png", "0001.npy", "poses.txt", "cam.txt"):
         assert (tmp_path / "cli" / "scene_00000" / name).read_bytes() == \
             (tmp_path / "lib" / "scene_00000" / name).read_bytes()
+
+
+def test_prepare_normals_writes_nothing_outside_the_data_set(tmp_path):
+    import pytest
+
+    out = tmp_path / "data"
+    write_synthetic_dataset(out, num_scenes=2, views_per_scene=2, height=24, width=32, seed=3)
+    victim = tmp_path / "victim" / "scene"
+    victim.parent.mkdir()
+    (out / "scene_00000").rename(victim)
+    (out / "train.txt").write_text("../victim/scene\n")
+    args = parser().parse_args(["prepare-normals", str(out)])
+    with pytest.raises(ValueError, match="train.txt:1: entry '../victim/scene' leaves"):
+        args.func(args)
+    assert not (tmp_path / "victim" / "new_normals").exists()

@@ -17,6 +17,7 @@ import torch
 
 from .data import (Compose, DemonDataset, Kitti2015Dataset, PhotometricJitter, RandomScaleCrop,
                    ScanNetDataset, SceneFlowDataset)
+from .data.demon import scene_list
 from .data.resample import pad_sample, resize_sample
 
 STEREO_DATASETS = ("sceneflow", "kitti")
@@ -26,8 +27,7 @@ def demon_scenes(root: Path, split: str) -> list[Path]:
     """Scene folders of a DeMoN-layout root: those in ``<split>.txt``, else every sub-folder
     holding a ``cam.txt`` (as in a folder of samples), else the root itself if it is a scene."""
     if (root / f"{split}.txt").is_file():
-        names = [n.strip() for n in (root / f"{split}.txt").read_text().splitlines() if n.strip()]
-        return [root / n for n in names]
+        return scene_list(root, split)
     if (root / "cam.txt").is_file():
         return [root]
     scenes = sorted(p for p in root.iterdir() if (p / "cam.txt").is_file())

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from .demon import read_scene
+from .demon import read_scene, scene_list
 from .io import read_npy
 from .normal_files import nas_normal_path, write_nas_normal
 from .normals import normals_from_depth
@@ -63,16 +63,15 @@ def add_prepare_normals_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_prepare_normals(args: argparse.Namespace) -> None:
-    names = []
+    scene_dirs = []
     for split in ("train", "test"):
-        list_file = args.data_dir / f"{split}.txt"
-        if list_file.is_file():
-            names += [n.strip() for n in list_file.read_text().splitlines() if n.strip()]
-    if not names:
+        if (args.data_dir / f"{split}.txt").is_file():
+            scene_dirs += scene_list(args.data_dir, split)
+    if not scene_dirs:
         raise FileNotFoundError(f"{args.data_dir}: no scenes in train.txt or test.txt")
     written = 0
-    for name in tqdm(sorted(set(names)), desc="scenes", unit="scene"):
-        scene = read_scene(args.data_dir / name)
+    for scene_dir in tqdm(sorted(set(scene_dirs)), desc="scenes", unit="scene"):
+        scene = read_scene(scene_dir)
         K = torch.from_numpy(scene.K)
         for frame in scene.frames:
             out = nas_normal_path(scene.path, frame)
