@@ -12,7 +12,7 @@ from nassd.data.geometry import backproject
 from nassd.data.normal_files import nas_normal_path, write_nas_normal
 from nassd.data.synthetic import write_synthetic_dataset
 
-SAMPLES = Path("/work/shared/data/demon_samples")
+SAMPLES = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "demon_samples"
 SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"]
 
 
@@ -158,3 +158,69 @@ def test_unequal_source_counts_need_num_sources(synthetic, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert len(DemonDataset(scenes, num_sources=2)) == 7
+
+
+def _copy_scene(synthetic, dest):
+    shutil.copytree(synthetic / "scene_00000", dest)
+    return dest
+
+
+def test_scene_lists_may_not_leave_the_root(synthetic, tmp_path):
+    from nassd.datasets import build_dataset
+
+    root = tmp_path / "data"
+    _copy_scene(synthetic, root / "scene_00000")
+    victim = _copy_scene(synthetic, tmp_path / "victim" / "scene")
+    for entry in ("../victim/scene", str(victim), "scene_00000/../../victim/scene"):
+        (root / "train.txt").write_text(f"scene_00000\n\n{entry}\n")
+        expected = f"train.txt:3: entry '{entry}' leaves {root}"
+        with pytest.raises(ValueError, match=expected):
+            DemonDataset(root, "train")
+        with pytest.raises(ValueError, match=expected):
+            build_dataset("demon", root, "train")
+    (root / "train.txt").write_text("./scene_00000\nscene_00000/../scene_00000\n")
+    assert len(DemonDataset(root, "train", num_sources=2)) == 8   # inside the root: read
+
+
+def test_negative_focal_length_and_skew_are_refused(synthetic, tmp_path):
+    scene = _copy_scene(synthetic, tmp_path / "scene")
+    K = np.loadtxt(scene / "cam.txt")
+    for change, match in (((0, 0), "focal lengths must be positive pixels, got fx=-"),
+                          ((1, 1), "focal lengths must be positive pixels"),
+                          ((0, 1), r"K must be \[\[fx,0,cx\],\[0,fy,cy\],\[0,0,1\]\]")):
+        bad = K.copy()
+        bad[change] = -K[0, 0] if change[0] == change[1] else 3.0
+        np.savetxt(scene / "cam.txt", bad)
+        with pytest.raises(ValueError, match=f"cam.txt: {match}"):
+            DemonDataset([scene])
+
+
+@pytest.mark.parametrize("change", ["zeros", "scaled", "reflected"])
+def test_a_pose_that_is_not_rigid_names_the_file_and_frame(synthetic, tmp_path, change):
+    scene = _copy_scene(synthetic, tmp_path / "scene")
+    poses = np.loadtxt(scene / "poses.txt")
+    P = poses[2].reshape(3, 4)
+    if change == "zeros":
+        P[:] = 0          # singular: np.linalg.inv fails at the first sample that needs it
+    elif change == "scaled":
+        P[:, :3] *= 1000
+    else:
+        P[0] *= -1
+    np.savetxt(scene / "poses.txt", poses)
+    with pytest.raises(ValueError, match="poses.txt: frame 0002: not a rigid pose"):
+        DemonDataset([scene])
+
+
+def test_negative_depth_warns_with_its_share(synthetic, tmp_path):
+    scene = _copy_scene(synthetic, tmp_path / "scene")
+    depth = np.load(scene / "0000.npy")
+    depth[:24] = -depth[:24]                                 # 24 of 96 rows: 25%
+    np.save(scene / "0000.npy", depth)
+    dataset = DemonDataset([scene])
+    with pytest.warns(UserWarning, match=r"0000.npy: 25.0% of the pixels have negative depth; "
+                                         "they count as unknown"):
+        sample = dataset[0]
+    assert (sample["depth"][0, :24] == 0).all() and (sample["depth"][0, 24:] > 0).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        dataset[1]                                           # no warning without negative depth

@@ -28,9 +28,11 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from .camera_checks import check_intrinsics, check_rigid
 from .geometry import relative_pose, to_homogeneous_pose
 from .io import PathLike, read_matrix, read_npy, read_text_rows
 from .normal_files import find_nas_normal, nas_normal_dirs, read_nas_normal
+from .paths import read_name_list
 from .sample import load_image, make_sample
 from .view_selection import points_from_depth, select_source_views
 
@@ -49,7 +51,8 @@ class DemonScene:
 
 
 def read_scene(scene_dir: PathLike) -> DemonScene:
-    """Index a DeMoN scene folder, checking that it is complete (poses may be non-finite)."""
+    """Index a DeMoN scene folder, checking that it is complete, that K is a pinhole K with
+    positive focal lengths and that every finite pose is rigid (poses may be non-finite)."""
     scene_dir = Path(scene_dir)
     if not scene_dir.is_dir():
         raise FileNotFoundError(f"no such scene folder: {scene_dir}")
@@ -64,20 +67,24 @@ def read_scene(scene_dir: PathLike) -> DemonScene:
     if not found:
         raise ValueError(f"{scene_dir}: no NNNN.jpg or NNNN.png frames")
     frames = sorted(found, key=int)
-    K = read_matrix(scene_dir / "cam.txt", (3, 3))
+    K = check_intrinsics(read_matrix(scene_dir / "cam.txt", (3, 3)), str(scene_dir / "cam.txt"))
     rows = read_text_rows(scene_dir / "poses.txt", 12)
     if len(rows) != len(frames):
         raise ValueError(f"{scene_dir / 'poses.txt'}: {len(rows)} poses for {len(frames)} frames")
     poses = to_homogeneous_pose(rows.reshape(-1, 3, 4))
+    for frame, P in zip(frames, poses):
+        if np.isfinite(P).all():
+            check_rigid(P, f"{scene_dir / 'poses.txt'}: frame {frame}")
     return DemonScene(scene_dir, frames, [found[f] for f in frames], K, poses)
 
 
 def scene_list(root: PathLike, split: str) -> list[Path]:
-    """Scene folders named in ``<root>/<split>.txt``."""
+    """Scene folders named in ``<root>/<split>.txt``; a name that leaves the root is an error
+    (paths.py)."""
     list_file = Path(root) / f"{split}.txt"
     if not list_file.is_file():
         raise FileNotFoundError(f"no scene list {list_file}")
-    return [Path(root) / name.strip() for name in list_file.read_text().splitlines() if name.strip()]
+    return read_name_list(list_file, root)
 
 
 class DemonDataset(torch.utils.data.Dataset):
@@ -202,6 +209,12 @@ class DemonDataset(torch.utils.data.Dataset):
         if depth.shape != size:
             raise ValueError(f"{path}: depth of shape {depth.shape} for an image of {size}")
         depth = torch.from_numpy(depth.astype(np.float32))
+        negative = float((depth < 0).float().mean())
+        if negative > 0:
+            # Depth is z in front of the camera: a negative value is no measurement (a sign
+            # flip or a marker of the file's format), counted as unknown, as NaN and 0 are.
+            warnings.warn(f"{path}: {negative:.1%} of the pixels have negative depth; they "
+                          "count as unknown (no value)", stacklevel=2)
         return torch.where(torch.isfinite(depth) & (depth > 0), depth, 0.0).unsqueeze(0)
 
     @staticmethod
