@@ -164,3 +164,32 @@ def test_photos_to_a_fused_cloud_with_sfm(sfm_run):
     assert width == 160 and height % 4 == 0 and 100 <= height <= 120   # undistortion crops
     assert {"nx", "red"} <= set(read_ply(out / "fused.ply"))
     assert (out / "preview.png").is_file() and (out / "sparse" / "0").is_dir()
+
+
+@pytest.mark.parametrize("rename", ["../escape.png", "...png"])
+def test_image_names_that_leave_the_folders_are_refused(posed_photos, checkpoint, tmp_path,
+                                                        capsys, rename):
+    # "../escape.png" leaves the image folder (and views/); "...png" is a file of the image
+    # folder, but its output folder would be views/.. = the output folder itself.
+    import pycolmap
+
+    images, model = posed_photos
+    photos = tmp_path / "photos" / "images"
+    photos.mkdir(parents=True)
+    reconstruction = pycolmap.Reconstruction(model)
+    for image in reconstruction.images.values():
+        name = rename if image.name == "photo_0.png" else image.name
+        (photos / name).write_bytes((images / image.name).read_bytes())
+        image.name = name
+    renamed = tmp_path / "renamed"
+    renamed.mkdir()
+    reconstruction.write_binary(renamed)
+    out = tmp_path / "photos" / "out"
+    assert run_cli("reconstruct", photos, out, "--colmap", renamed, "--checkpoint", checkpoint,
+                   "--ops", "reference", "--device", "cpu", "--num-sources", 2,
+                   "--no-progress") == 1
+    err = capsys.readouterr().err
+    assert f"entry '{rename if rename.startswith('../') else '..'}' leaves" in err
+    written = sorted(p.relative_to(tmp_path) for p in (tmp_path / "photos").rglob("*")
+                     if p.suffix in (".npy", ".ply", ".json") or p.name == "views")
+    assert written == []

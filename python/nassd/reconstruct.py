@@ -99,6 +99,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from .checkpoint import load_checkpoint, model_from_checkpoint
     from .cloud_preview import render_cloud_preview
     from .data import colmap
+    from .data.paths import path_under
     from .data.view_selection import covisibility_scores, select_covisible_views
     from .distributed import choose_device
     from .fusion import fuse_depth_maps
@@ -132,6 +133,10 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         model_dir, image_dir = colmap.undistort_model(model_dir, image_dir,
                                                       out_dir / "undistorted")
     views = colmap.read_colmap_model(model_dir, image_dir)
+    # Checked before any view is written: "...png" is a name inside image_dir, but its folder
+    # "views/.." is not inside views/.
+    view_dirs = [path_under(out_dir / "views", Path(name).with_suffix(""),
+                            f"{model_dir}: image {name!r}") for name in views.names]
     print(f"{len(views)} of {len(names)} images registered, {len(views.points)} sparse points")
     lap("sfm")
 
@@ -153,7 +158,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     def on_view(i: int, output) -> None:
         sample, scale = prepared[i]
         output = _scaled(output, scale)
-        write_outputs(out_dir / "views" / Path(views.names[i]).with_suffix(""), sample, output,
+        write_outputs(view_dirs[i], sample, output,
                       config.model.num_planes * config.model.mindepth / scale)
         depths[i] = output.final_depth[0, 0]
         if normals is not None:

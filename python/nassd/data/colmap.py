@@ -24,6 +24,7 @@ import torch.nn.functional as F
 
 from .geometry import pixel_grid, relative_pose
 from .io import PathLike
+from .paths import path_under
 from .sample import load_image
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
@@ -139,8 +140,9 @@ def is_pinhole_model(model_dir: PathLike) -> bool:
 def read_colmap_model(model_dir: PathLike, image_dir: PathLike) -> ColmapViews:
     """The registered images of a pinhole COLMAP model whose image names live in ``image_dir``.
 
-    Raises ``ValueError`` for a model with fewer than 2 registered images, with no 3D points or
-    with distorted cameras, and ``FileNotFoundError`` when images named by the model are missing.
+    Raises ``ValueError`` for a model with fewer than 2 registered images, with no 3D points,
+    with distorted cameras or with an image name that leaves ``image_dir`` (paths.py), and
+    ``FileNotFoundError`` when images named by the model are missing.
     """
     reconstruction = _load_reconstruction(model_dir)
     image_dir = Path(image_dir)
@@ -153,6 +155,8 @@ def read_colmap_model(model_dir: PathLike, image_dir: PathLike) -> ColmapViews:
         raise ValueError(f"{model_dir}: the model has no 3D points, which set each view's depth "
                          "range and source views; export the model with its points3D "
                          "(or triangulate it in COLMAP)")
+    for image in images:           # names come from the model file: they stay in image_dir
+        path_under(image_dir, image.name, f"{model_dir}: image {image.image_id}")
     missing = [im.name for im in images if not (image_dir / im.name).is_file()]
     if missing:
         raise FileNotFoundError(
