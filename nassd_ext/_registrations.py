@@ -13,9 +13,26 @@ import torch
 _ops = torch.ops.nassd
 
 
+def _one_device(op: str, first: str, tensor: torch.Tensor, **others) -> None:
+    """The device check of the C++ kernels, for the fake kernels.
+
+    The dispatcher sends a call with any ``meta`` tensor to the fake kernel, whatever the
+    devices of the other tensors, so without this check a call with one meta tensor and the
+    rest on the CPU returned uninitialised CPU memory. RuntimeError, as TORCH_CHECK raises.
+    """
+    for name, other in others.items():
+        for i, t in enumerate(other if isinstance(other, (list, tuple)) else [other]):
+            if t is not None and t.device != tensor.device:
+                label = f"{name}[{i}]" if isinstance(other, (list, tuple)) else name
+                raise RuntimeError(f"{op}: {label} is on {t.device} but {first} is on "
+                                   f"{tensor.device}")
+
+
 # --- plane_sweep_volume --------------------------------------------------------------------------
 @torch.library.register_fake("nassd::plane_sweep_volume")
 def _(ref, src, K_ref, K_src, src_T_ref, depths, mode="concat", groups=1):
+    _one_device("plane_sweep_volume", "ref", ref, src=src, K_ref=K_ref, K_src=K_src,
+                src_T_ref=src_T_ref, depths=depths)
     B, C, H, W = ref.shape
     channels = {"concat": 2 * C, "warp": C, "correlation": groups}[mode]
     return ref.new_empty((B, channels, depths.shape[1], H, W))
@@ -23,6 +40,8 @@ def _(ref, src, K_ref, K_src, src_T_ref, depths, mode="concat", groups=1):
 
 @torch.library.register_fake("nassd::_plane_sweep_volume_backward")
 def _(grad, ref, src, K_ref, K_src, src_T_ref, depths, mode, groups):
+    _one_device("_plane_sweep_volume_backward", "ref", ref, grad=grad, src=src, K_ref=K_ref,
+                K_src=K_src, src_T_ref=src_T_ref, depths=depths)
     return torch.empty_like(ref), torch.empty_like(src)
 
 
@@ -51,6 +70,7 @@ def _(x, eps=1e-12):
 
 @torch.library.register_fake("nassd::_normalized_slice_sum_backward")
 def _(grad, x, eps):
+    _one_device("_normalized_slice_sum_backward", "x", x, grad=grad)
     # The gradient of every slice is the same: one (B,1,C,H,W) tensor expanded over S.
     B, S, C, H, W = x.shape
     return x.new_empty((B, 1, C, H, W)).expand(B, S, C, H, W)
@@ -59,6 +79,7 @@ def _(grad, x, eps):
 # --- slice_net -----------------------------------------------------------------------------------
 @torch.library.register_fake("nassd::slice_net")
 def _(volume, weights, dilations, shared, negative_slope, reduce, chunk):
+    _one_device("slice_net", "volume", volume, weights=weights, shared=shared)
     B, _, S, H, W = volume.shape
     cout = weights[-1].shape[0]
     if reduce == "none":
@@ -68,6 +89,8 @@ def _(volume, weights, dilations, shared, negative_slope, reduce, chunk):
 
 @torch.library.register_fake("nassd::_slice_net_backward")
 def _(grad, volume, weights, dilations, shared, negative_slope, reduce, chunk):
+    _one_device("_slice_net_backward", "volume", volume, grad=grad, weights=weights,
+                shared=shared)
     grad_shared = torch.empty_like(shared) if shared is not None else volume.new_empty((0,))
     return torch.empty_like(volume), [torch.empty_like(w) for w in weights], grad_shared
 
@@ -98,6 +121,7 @@ torch.library.register_autograd("nassd::slice_net", _slice_net_backward,
 # --- depth_normal_consistency --------------------------------------------------------------------
 @torch.library.register_fake("nassd::depth_normal_consistency")
 def _(depth, normal, K, mask=None, beta=1.0, scale=100.0, eps=1e-3, reduction="mean"):
+    _one_device("depth_normal_consistency", "depth", depth, normal=normal, K=K, mask=mask)
     if reduction == "none":
         B, _, H, W = depth.shape
         return depth.new_empty((B, 2, H, W))
@@ -106,6 +130,7 @@ def _(depth, normal, K, mask=None, beta=1.0, scale=100.0, eps=1e-3, reduction="m
 
 @torch.library.register_fake("nassd::_depth_normal_consistency_forward")
 def _(depth, normal, K, mask, beta, scale, eps, reduction):
+    _one_device("depth_normal_consistency", "depth", depth, normal=normal, K=K, mask=mask)
     if reduction == "none":
         B, _, H, W = depth.shape
         loss = depth.new_empty((B, 2, H, W))
@@ -116,6 +141,8 @@ def _(depth, normal, K, mask, beta, scale, eps, reduction):
 
 @torch.library.register_fake("nassd::_depth_normal_consistency_backward")
 def _(grad, depth, normal, K, mask, count, beta, scale, eps, reduction):
+    _one_device("_depth_normal_consistency_backward", "depth", depth, grad=grad, normal=normal,
+                K=K, mask=mask, count=count)
     return torch.empty_like(depth), torch.empty_like(normal)
 
 
@@ -126,12 +153,14 @@ def _soft_argmin_dtype(cost):
 
 @torch.library.register_fake("nassd::soft_argmin_depth")
 def _(cost, depths, factor):
+    _one_device("soft_argmin_depth", "cost", cost, depths=depths)
     B, _, D, h, w = cost.shape
     return cost.new_empty((B, 1, factor * h, factor * w), dtype=_soft_argmin_dtype(cost))
 
 
 @torch.library.register_fake("nassd::_soft_argmin_depth_backward")
 def _(grad, cost, depths, factor):
+    _one_device("_soft_argmin_depth_backward", "cost", cost, grad=grad, depths=depths)
     return torch.empty_like(cost)
 
 

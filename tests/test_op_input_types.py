@@ -1,5 +1,7 @@
 """The ops' wrappers and references on inputs of the wrong kind (lists, numbers) and on the meta
 device: a TypeError naming the argument, or — on meta — the output's shape (shape inference)."""
+import re
+
 import pytest
 import torch
 
@@ -53,3 +55,55 @@ def test_meta_inputs_give_the_output_shape(impl):
     assert loss.device.type == "meta" and loss.shape == (1, 2, 5, 6)
     normal = impl.normalized_slice_sum(torch.rand(1, 2, 3, 4, 5, device="meta"))
     assert normal.device.type == "meta" and normal.shape == (1, 3, 4, 5)
+
+
+def _direct_calls():
+    """Each op called through torch.ops.nassd with CPU tensors: (op, its tensor arguments by
+    name in order, the other arguments)."""
+    sweep = _sweep_inputs()
+    depth, normal = torch.rand(1, 1, 5, 6) + 1, torch.rand(1, 3, 5, 6)
+    volume, weight = torch.rand(1, 2, 3, 5, 5), torch.rand(2, 3, 3, 3)
+    return {
+        "plane_sweep_volume": (sweep, ("concat", 1)),
+        "soft_argmin_depth": ({"cost": torch.rand(1, 1, 3, 2, 2),
+                               "depths": torch.tensor([[1.0, 2.0, 4.0]])}, (2,)),
+        "depth_normal_consistency": ({"depth": depth, "normal": normal, "K": sweep["K_ref"],
+                                      "mask": torch.ones(1, 1, 5, 6, dtype=torch.bool)},
+                                     (1.0, 100.0, 1e-3, "mean")),
+        "slice_net": ({"volume": volume, "weights": [weight], "dilations": [1],
+                       "shared": torch.rand(1, 1, 5, 5)}, (0.1, "sum", 3)),
+    }
+
+
+def _one_meta_cases():
+    # Every tensor argument but the first, which the others are compared with.
+    for op, (tensors, _) in _direct_calls().items():
+        for name in list(tensors)[1:]:
+            if name != "dilations":
+                yield op, name
+
+
+@pytest.mark.parametrize("op,name", list(_one_meta_cases()))
+def test_direct_call_with_one_meta_tensor_names_it(op, name):
+    # The dispatcher sends any call with a meta tensor to the fake kernel: it must refuse mixed
+    # devices as the CPU and CUDA kernels do, not return uninitialised CPU memory.
+    tensors, rest = _direct_calls()[op]
+    value = tensors[name]
+    tensors[name] = [t.to("meta") for t in value] if isinstance(value, list) else value.to("meta")
+    label = re.escape("weights[0]" if name == "weights" else name)
+    with pytest.raises(RuntimeError, match=f"^{op}: {label} is on meta but {next(iter(tensors))} "
+                                           "is on cpu$"):
+        getattr(torch.ops.nassd, op)(*tensors.values(), *rest)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("op,name", list(_one_meta_cases()))
+def test_direct_call_with_one_cuda_tensor_names_it(op, name):
+    # Here the CUDA kernels' own checks (csrc/ops/<op>.cpp) answer.
+    tensors, rest = _direct_calls()[op]
+    value = tensors[name]
+    tensors[name] = [t.cuda() for t in value] if isinstance(value, list) else value.cuda()
+    label = re.escape("weights[0]" if name == "weights" else name)
+    with pytest.raises(RuntimeError, match=f"{op}: {label} is on cuda:0 but "
+                                           f"{next(iter(tensors))} is on cpu"):
+        getattr(torch.ops.nassd, op)(*tensors.values(), *rest)

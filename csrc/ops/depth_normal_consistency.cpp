@@ -33,15 +33,17 @@ void check_consistency_inputs(const at::Tensor& depth, const at::Tensor& normal,
               "depth_normal_consistency: depth must be floating point, got ", depth.scalar_type());
   TORCH_CHECK(normal.scalar_type() == depth.scalar_type(), "depth_normal_consistency: normal dtype ",
               normal.scalar_type(), " differs from depth dtype ", depth.scalar_type());
-  TORCH_CHECK(normal.device() == depth.device() && K.device() == depth.device(),
-              "depth_normal_consistency: depth, normal and K must be on one device");
+  TORCH_CHECK(normal.device() == depth.device(), "depth_normal_consistency: normal is on ",
+              normal.device(), " but depth is on ", depth.device());
+  TORCH_CHECK(K.device() == depth.device(), "depth_normal_consistency: K is on ", K.device(),
+              " but depth is on ", depth.device());
   if (mask.has_value()) {
     const auto& mk = *mask;
     TORCH_CHECK(mk.dim() == 4 && mk.size(0) == depth.size(0) && mk.size(1) == 1 &&
                     mk.size(2) == depth.size(2) && mk.size(3) == depth.size(3),
                 "depth_normal_consistency: mask must be (B,1,H,W) matching depth, got ", mk.sizes());
-    TORCH_CHECK(mk.device() == depth.device(), "depth_normal_consistency: mask must be on ",
-                depth.device(), ", got ", mk.device());
+    TORCH_CHECK(mk.device() == depth.device(), "depth_normal_consistency: mask is on ",
+                mk.device(), " but depth is on ", depth.device());
   }
 }
 

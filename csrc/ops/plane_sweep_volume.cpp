@@ -4,6 +4,8 @@
 
 #include <torch/library.h>
 
+#include <utility>
+
 namespace nassd {
 
 at::Tensor plane_sweep_projection(const at::Tensor& K_ref, const at::Tensor& K_src,
@@ -61,9 +63,12 @@ void check_plane_sweep_inputs(const at::Tensor& ref, const at::Tensor& src, cons
   TORCH_CHECK(src.scalar_type() == ref.scalar_type(), "plane_sweep_volume: src dtype ",
               src.scalar_type(), " differs from ref dtype ", ref.scalar_type());
   TORCH_CHECK(at::isFloatingType(ref.scalar_type()), "plane_sweep_volume: ref must be floating point");
-  for (const auto* t : {&src, &K_ref, &K_src, &src_T_ref, &depths}) {
-    TORCH_CHECK(t->device() == ref.device(), "plane_sweep_volume: all inputs must be on ",
-                ref.device(), ", got one on ", t->device());
+  const std::pair<const char*, const at::Tensor*> others[] = {
+      {"src", &src}, {"K_ref", &K_ref}, {"K_src", &K_src}, {"src_T_ref", &src_T_ref},
+      {"depths", &depths}};
+  for (const auto& [name, t] : others) {
+    TORCH_CHECK(t->device() == ref.device(), "plane_sweep_volume: ", name, " is on ", t->device(),
+                " but ref is on ", ref.device());
   }
   if (mode == kCorrelation) {
     TORCH_CHECK(groups >= 1 && C % groups == 0, "plane_sweep_volume: groups (", groups,

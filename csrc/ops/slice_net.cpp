@@ -40,12 +40,16 @@ void check_slice_net_inputs(const at::Tensor& volume, at::TensorList weights,
                     shared->size(2) == volume.size(3) && shared->size(3) == volume.size(4),
                 "slice_net: shared must be (B,Cs,H,W) matching volume ", volume.sizes(), ", got ",
                 shared->sizes());
+    TORCH_CHECK(shared->device() == volume.device(), "slice_net: shared is on ",
+                shared->device(), " but volume is on ", volume.device());
     cin += shared->size(1);
   }
   for (size_t i = 0; i < weights.size(); ++i) {
     TORCH_CHECK(weights[i].dim() == 4 && weights[i].size(1) == cin && weights[i].size(2) == 3 &&
                     weights[i].size(3) == 3,
                 "slice_net: weights[", i, "] must be (Cout,", cin, ",3,3), got ", weights[i].sizes());
+    TORCH_CHECK(weights[i].device() == volume.device(), "slice_net: weights[", i, "] is on ",
+                weights[i].device(), " but volume is on ", volume.device());
     TORCH_CHECK(dilations[i] >= 1, "slice_net: dilations[", i, "] must be >= 1");
     cin = weights[i].size(0);
   }

@@ -16,7 +16,7 @@ int64_t check_soft_argmin_inputs(const at::Tensor& cost, const at::Tensor& depth
               ") for cost ", cost.sizes(), ", got ", depths.sizes());
   TORCH_CHECK(at::isFloatingType(depths.scalar_type()),
               "soft_argmin_depth: depths must be floating point, got ", depths.scalar_type());
-  TORCH_CHECK(depths.device() == cost.device(), "soft_argmin_depth: depths are on ",
+  TORCH_CHECK(depths.device() == cost.device(), "soft_argmin_depth: depths is on ",
               depths.device(), " but cost is on ", cost.device());
   TORCH_CHECK(factor >= 1, "soft_argmin_depth: factor must be >= 1, got ", factor);
   return cost.size(2);
