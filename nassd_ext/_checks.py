@@ -72,8 +72,21 @@ def pose(name: str, T: torch.Tensor, b: int) -> None:
         raise ValueError(f"{name} must be (B,4,4) or (B,3,4), got shape {tuple(T.shape)}")
     batch(name, T, b, "one pose per sample")
     floating(name, T)
-    if _reads_values(T) and not bool(torch.isfinite(T).all()):
+    if not _reads_values(T):
+        return
+    if not bool(torch.isfinite(T).all()):
         raise ValueError(f"{name} has non-finite entries (NaN or inf pose)")
+    # X_src = R X_ref + t with R a rotation: an all-zero or scaled R would project every
+    # point to one pixel, or to the wrong ones, without error.
+    R = T[:, :3, :3].double()
+    error = (R.transpose(1, 2) @ R - torch.eye(3, dtype=R.dtype)).abs().amax((1, 2))
+    tolerance = max(1e-3, 8 * torch.finfo(T.dtype).eps)
+    bad = (error > tolerance) | (torch.linalg.det(R) <= 0)
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0])
+        raise ValueError(f"{name}[{i}] is not a rigid motion: its 3x3 R must be a rotation "
+                         f"(R^T R = I, det R = +1), got max |R^T R - I| = {float(error[i]):.3g}, "
+                         f"det R = {float(torch.linalg.det(R[i])):.3g}")
 
 
 def choice(name: str, value: str, allowed: Sequence[str]) -> None:
@@ -187,5 +200,11 @@ def soft_argmin_depth(cost, depths, factor) -> None:
         raise ValueError(f"depths must be (B,D) = {(B, D)} for cost of shape {tuple(cost.shape)}, "
                          f"got shape {tuple(depths.shape)}")
     same_device("cost", cost, depths=depths)
+    # 1/z of a plane at depth 0 is infinite and a negative one pulls E[1/z] below the floor:
+    # both would give a finite but meaningless depth.
+    if _reads_values(depths) and not bool((depths > 0).all()):
+        value = float(depths[~(depths > 0)][0])
+        raise ValueError(f"depths must be positive plane depths in (0, inf] (inf: the plane at "
+                         f"infinity), got {value:g}")
     if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
         raise ValueError(f"factor must be a positive integer, got {factor!r}")

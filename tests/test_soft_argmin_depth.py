@@ -178,6 +178,12 @@ class TestSoftArgminDepth:
             nassd_ext.soft_argmin_depth(cost, depths[:, :3], 4)
         with pytest.raises(ValueError, match="factor"):
             nassd_ext.soft_argmin_depth(cost, depths, 0)
+        for bad in (0.0, -1.0, float("nan")):
+            planes = depths.clone()
+            planes[1, 2] = bad
+            for impl in (nassd_ext, reference):
+                with pytest.raises(ValueError, match="depths must be positive plane depths"):
+                    impl.soft_argmin_depth(cost, planes, 4)
         with pytest.raises(RuntimeError, match="grad must be"):
             torch.ops.nassd._soft_argmin_depth_backward(torch.zeros(2, 1, 3, 5, device=device),
                                                         cost, depths, 4)
