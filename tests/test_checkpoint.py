@@ -111,3 +111,21 @@ def test_newest_intact_checkpoint_falls_back_past_a_truncated_one(tmp_path):
     (tmp_path / "step_00000001.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="no intact checkpoint.*step_00000001.pt is empty"):
         newest_intact_checkpoint(tmp_path)
+
+
+class _RunsCode:
+    """Pickled as a call of print: what weights_only loading refuses."""
+
+    def __reduce__(self):
+        return (print, ("loaded",))
+
+
+def test_a_pickled_object_is_refused_with_the_reason(tmp_path, capsys):
+    path = tmp_path / "code.pt"
+    torch.save({**_checkpoint(1), "extra": _RunsCode()}, path)
+    with pytest.raises(CheckpointError) as raised:
+        load_checkpoint(path)
+    message = str(raised.value)
+    assert "\n" not in message and "code.pt holds objects other than tensors" in message
+    assert "Unsupported global: GLOBAL" in message and "print" in message   # the reason
+    assert "weights_only" not in message and capsys.readouterr().out == ""

@@ -89,6 +89,12 @@ def _digest(digest, value) -> None:
         digest.update(f"V{value!r}".encode())
 
 
+# The reason in torch.load's refusal of a pickled object under weights_only=True.
+# Its first sentence: what was refused ("Unsupported global: GLOBAL x.y was not an allowed
+# global by default"), without the advice on allowing it that follows.
+_WEIGHTS_ONLY_REASON = re.compile(r"WeightsUnpickler error: (.*?)(?:\.\s|\.?$)", re.MULTILINE)
+
+
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     """Read and check a checkpoint; errors name the file and what is wrong with it."""
     path = Path(path)
@@ -100,6 +106,13 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # torch raises many types for a damaged zip/pickle
+        refused = _WEIGHTS_ONLY_REASON.search(str(error))
+        if refused is not None:
+            # torch's message starts with advice to load with weights_only=False, which runs
+            # the file's code; the reason is further down.
+            raise CheckpointError(
+                f"checkpoint {path} holds objects other than tensors and plain values, which "
+                f"are not loaded (they could run code): {refused.group(1)[:200]}") from error
         first = (str(error).splitlines() or [""])[0][:200]
         raise CheckpointError(f"checkpoint {path} cannot be read — truncated or corrupt? "
                               f"({type(error).__name__}: {first})") from error
