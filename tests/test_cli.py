@@ -190,3 +190,136 @@ def test_infer_refuses_a_checkpoint_with_nan_weights(trained, tmp_path, capsys):
                    "--ops", "reference", "--out-dir", tmp_path / "out") == 1
     assert f"holds non-finite weights ({name})" in capsys.readouterr().err
     assert not (tmp_path / "out" / "depth.npy").exists()
+
+
+def _files_of_scene(data_dir, tmp_path):
+    """Scene 0's frames 0 (reference) and 1 as infer's file inputs: (ref, src, K file, pose)."""
+    scene = read_scene(data_dir / "scene_00000")
+    np.savetxt(tmp_path / "K.txt", scene.K)
+    pose = relative_pose(scene.poses[1], scene.poses[0])
+    return scene, pose
+
+
+@pytest.mark.parametrize("bad", ["zero pose", "scaled R", "negative fx", "last row"])
+def test_infer_refuses_cameras_that_are_not_pinhole_and_rigid(trained, tmp_path, capsys, bad):
+    data_dir, checkpoint = trained
+    scene, pose = _files_of_scene(data_dir, tmp_path)
+    K = scene.K.copy()
+    if bad == "zero pose":
+        pose = np.zeros((4, 4))
+    elif bad == "scaled R":
+        pose[:3, :3] *= 1000
+    elif bad == "negative fx":
+        K[0, 0] *= -1
+    else:
+        pose[3, 3] = 2
+    np.savetxt(tmp_path / "pose.txt", pose)
+    np.savetxt(tmp_path / "K.txt", K)
+    assert run_cli("infer", "--checkpoint", checkpoint, "--ref", scene.images[0],
+                   "--src", scene.images[1], "--K", tmp_path / "K.txt", "--poses",
+                   tmp_path / "pose.txt", "--ops", "reference", "--out-dir", tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    named = "K.txt: focal lengths must be positive" if bad == "negative fx" else "pose.txt: "
+    assert named in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out" / "depth.npy").exists()
+
+
+def test_a_singular_pose_in_a_scene_names_the_file_and_frame(trained, tmp_path, capsys):
+    import shutil
+
+    data_dir, checkpoint = trained
+    scene = tmp_path / "scene"
+    shutil.copytree(data_dir / "scene_00000", scene)
+    poses = np.loadtxt(scene / "poses.txt")
+    poses[1] = 0
+    np.savetxt(scene / "poses.txt", poses)
+    assert run_cli("infer", "--checkpoint", checkpoint, "--scene", scene, "--ops", "reference",
+                   "--out-dir", tmp_path / "out") == 1
+    assert "poses.txt: frame 0001: not a rigid pose" in capsys.readouterr().err
+
+
+def _evaluate(checkpoint, data_dir, out_dir, *more):
+    return run_cli("evaluate", "--checkpoint", checkpoint, "--data", f"synthetic={data_dir}",
+                   "--ops", "reference", "--out-dir", out_dir, "--no-progress", *more)
+
+
+def _infer(checkpoint, data_dir, out_dir, *more):
+    return run_cli("infer", "--checkpoint", checkpoint, "--scene", data_dir / "scene_00000",
+                   "--ops", "reference", "--out-dir", out_dir, *more)
+
+
+@pytest.mark.parametrize("command", [_infer, _evaluate], ids=["infer", "evaluate"])
+def test_an_out_dir_that_takes_no_files_is_one_line(trained, tmp_path, capsys, command):
+    data_dir, checkpoint = trained
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert command(checkpoint, data_dir, a_file) == 1
+    assert f"--out-dir {a_file} is a file, not a folder" in capsys.readouterr().err
+    assert command(checkpoint, data_dir, a_file / "sub") == 1
+    assert f"--out-dir {a_file / 'sub'}: cannot write there" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [_infer, _evaluate], ids=["infer", "evaluate"])
+def test_a_read_only_out_dir_is_one_line(trained, tmp_path, capsys, command):
+    import os
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes into read-only folders")
+    data_dir, checkpoint = trained
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o555)
+    assert command(checkpoint, data_dir, locked) == 1
+    assert f"--out-dir {locked}: cannot write there (Permission denied)" in \
+        capsys.readouterr().err
+
+
+def test_an_image_too_large_for_pil_is_one_line(trained, tmp_path, capsys, monkeypatch):
+    from PIL import Image
+
+    data_dir, checkpoint = trained
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", SIZE[0] * SIZE[1] // 4)
+    assert _infer(checkpoint, data_dir, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "0000.png: too many pixels to read" in err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("command", [_infer, _evaluate], ids=["infer", "evaluate"])
+def test_out_of_memory_suggests_a_smaller_size(trained, tmp_path, capsys, monkeypatch, command):
+    data_dir, checkpoint = trained
+
+    def out_of_memory(*args, **kwargs):
+        # What the CPU allocator raises (a RuntimeError) for an image too large for the memory.
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: "
+                           "can't allocate memory: you tried to allocate 40000000000000 bytes. "
+                           "Error code 12 (Cannot allocate memory)")
+
+    monkeypatch.setattr(f"nassd.{command.__name__[1:]}.run_model", out_of_memory)
+    assert command(checkpoint, data_dir, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "out of memory running the model on" in err and "give a smaller --size HxW" in err
+    assert len(err.splitlines()) == 1, err
+
+
+def test_evaluate_batch_size_below_one_is_refused(trained, tmp_path, capsys):
+    data_dir, checkpoint = trained
+    for size in (0, -2):
+        assert _evaluate(checkpoint, data_dir, tmp_path / "out", "--batch-size", size) == 1
+        assert f"--batch-size must be >= 1 (images per forward pass), got {size}" in \
+            capsys.readouterr().err
+
+
+def test_a_data_loader_worker_error_is_one_line(trained, tmp_path, capsys):
+    import shutil
+
+    data_dir, _ = trained
+    broken = tmp_path / "data"
+    shutil.copytree(data_dir, broken)
+    for depth in broken.glob("scene_*/[0-9][0-9][0-9][0-9].npy"):
+        depth.write_bytes(b"not an array")
+    config = write_tiny_config(tmp_path / "tiny.yaml", broken, tmp_path / "run")
+    assert run_cli("train", "--config", config, "--steps", 1, "--workers", 1,
+                   "--no-progress") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("nassd train: error: ") and "cannot read .npy array" in err[0]
+    assert err[0].endswith("(in DataLoader worker process 0)")

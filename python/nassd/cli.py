@@ -22,6 +22,7 @@ from .evaluate import add_evaluate_parser
 from .infer import add_infer_parser
 from .reconstruct import add_reconstruct_parser
 from .train import NonFiniteLossError, add_train_parser
+from .user_errors import one_line
 from .viz import add_viz_parser
 
 _USER_ERRORS = (FileNotFoundError, NotADirectoryError, ValueError, CheckpointError,
@@ -50,7 +51,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except _USER_ERRORS as error:
         if args.debug:
             raise
-        print(f"nassd {args.command}: error: {error}", file=sys.stderr)
+        print(f"nassd {args.command}: error: {one_line(error)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"nassd {args.command}: interrupted", file=sys.stderr)

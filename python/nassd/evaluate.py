@@ -270,10 +270,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from .datasets import STEREO_DATASETS, ResizedDataset, build_dataset
     from .distributed import choose_device
 
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1 (images per forward pass), got "
+                         f"{args.batch_size}")
     if args.batch_size > 1 and args.size is None:
         raise ValueError("--batch-size > 1 needs --size HxW (images of one size to batch)")
     from .shipped import checkpoint_or_shipped
+    from .user_errors import smaller_size_on_out_of_memory, writable_dir
 
+    writable_dir(args.out_dir)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "evaluate")
     device = choose_device(args.device)
     ckpt = load_checkpoint(checkpoint)
@@ -290,11 +295,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
         dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources),
                                  args.size)
-        report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
-                                args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size,
-                                on_prediction=picture_writer(args.out_dir / "pictures", label,
-                                                             args.pictures, args.figure_format))
+        size = "x".join(map(str, args.size)) if args.size else "native-size"
+        with smaller_size_on_out_of_memory(f"{size} images of --data {name}={path}"):
+            report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
+                                    args.amp, args.max_samples, not args.no_progress,
+                                    desc=label, batch_size=args.batch_size,
+                                    on_prediction=picture_writer(args.out_dir / "pictures",
+                                                                 label, args.pictures,
+                                                                 args.figure_format))
         if not report.summary.get("all", {}).get("images"):
             raise ValueError(f"--data {name}={path}: no image has ground truth to score "
                              f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "

@@ -25,6 +25,7 @@ import torch
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .config import parse_size
 from .data import read_scene
+from .data.camera_checks import check_intrinsics, check_rigid
 from .data.geometry import backproject, relative_pose
 from .data.io import read_matrix, read_text_rows
 from .data.sample import load_image
@@ -37,17 +38,22 @@ from .pictures import (add_format_option, depth_panel, depth_range, map_figure, 
 from .ply import write_ply
 from .run_options import add_run_options
 from .shipped import checkpoint_or_shipped
+from .user_errors import smaller_size_on_out_of_memory, writable_dir
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
-    """A (4, 4) ``src_T_ref`` from a text file of a 4x4 or 3x4 matrix; must be finite."""
+    """A (4, 4) ``src_T_ref`` from a text file of a 4x4 or 3x4 matrix; must be finite and
+    rigid (a rotation and a translation; a 4x4's last row (0, 0, 0, 1))."""
     rows = read_text_rows(path, 4)
     if rows.shape[0] not in (3, 4) or not np.isfinite(rows).all():
         raise ValueError(f"{path}: expected a finite 4x4 or 3x4 pose matrix, got "
                          f"{rows.shape[0]} rows")
+    if rows.shape[0] == 4 and not np.array_equal(rows[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{path}: the last row of a 4x4 pose must be 0 0 0 1, got "
+                         f"{' '.join(f'{v:g}' for v in rows[3])}")
     pose = np.eye(4)
     pose[:rows.shape[0]] = rows
-    return torch.from_numpy(pose).float()
+    return torch.from_numpy(check_rigid(pose, str(path))).float()
 
 
 def load_sources(paths: list, ref_path, ref_image: torch.Tensor) -> torch.Tensor:
@@ -69,7 +75,7 @@ def sample_from_files(ref: Path, srcs: list[Path], K_path: Path, poses: list[Pat
                          "one src_T_ref pose file per source image")
     ref_image = load_image(ref)
     src_images = load_sources(srcs, ref, ref_image)
-    K = torch.from_numpy(read_matrix(K_path, (3, 3))).float()
+    K = torch.from_numpy(check_intrinsics(read_matrix(K_path, (3, 3)), str(K_path))).float()
     return {"ref_image": ref_image, "src_images": src_images, "K": K,
             "src_T_ref": torch.stack([read_pose(p) for p in poses])}
 
@@ -152,6 +158,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_infer(args: argparse.Namespace) -> int:
+    writable_dir(args.out_dir)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "infer")
     if args.scene is not None:
         sample = sample_from_scene(args.scene, args.ref_frame, args.src_frames)
@@ -171,7 +178,9 @@ def run_infer(args: argparse.Namespace) -> int:
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
     if args.fast:
         model = fast_inference(model, device)
-    output = run_model(model, batch, args.amp, return_probability=True)
+    height, width = sample["ref_image"].shape[-2:]
+    with smaller_size_on_out_of_memory(f"{height}x{width} images"):
+        output = run_model(model, batch, args.amp, return_probability=True)
     if isinstance(model, FastInference):
         print(f"time per stage (includes compilation): {format_stage_times(model.stage_times(0))}")
     written = write_outputs(args.out_dir, sample, output,

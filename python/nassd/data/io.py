@@ -29,6 +29,10 @@ def read_rgb(path: PathLike) -> np.ndarray:
     try:
         with Image.open(path) as image:
             return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
+    except Image.DecompressionBombError as error:
+        # PIL refuses images of more than 2 * Image.MAX_IMAGE_PIXELS pixels before decoding.
+        raise ValueError(f"{path}: too many pixels to read ({error}); resize the image "
+                         "beforehand") from error
     except (OSError, ValueError, SyntaxError) as error:
         raise ValueError(f"{path}: cannot decode image ({error})") from error
 
