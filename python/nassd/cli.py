@@ -21,6 +21,7 @@ from nassd.commands.demo import add_demo_parser
 from nassd.commands.evaluate import add_evaluate_parser
 from nassd.commands.infer import add_infer_parser
 from nassd.commands.reconstruct import add_reconstruct_parser
+from nassd.runtime.user_errors import one_line
 from nassd.training.loop import NonFiniteLossError
 from nassd.commands.train import add_train_parser
 from nassd.commands.viz import add_viz_parser
@@ -51,7 +52,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except _USER_ERRORS as error:
         if args.debug:
             raise
-        print(f"nassd {args.command}: error: {error}", file=sys.stderr)
+        print(f"nassd {args.command}: error: {one_line(error)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"nassd {args.command}: interrupted", file=sys.stderr)

@@ -13,6 +13,7 @@ from nassd.evaluation import protocols
 from nassd.evaluation.evaluator import (evaluate_model, flatten, format_report, picture_writer,
                                         write_report)
 from nassd.pictures.figures import add_format_option
+from nassd.runtime.user_errors import smaller_size_on_out_of_memory, writable_dir
 from nassd.training.config import parse_size
 
 
@@ -72,10 +73,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from nassd.data.datasets import STEREO_DATASETS, ResizedDataset, build_dataset
     from nassd.runtime.distributed import choose_device
 
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1 (images per forward pass), got "
+                         f"{args.batch_size}")
     if args.batch_size > 1 and args.size is None:
         raise ValueError("--batch-size > 1 needs --size HxW (images of one size to batch)")
     from nassd.training.shipped import checkpoint_or_shipped
 
+    writable_dir(args.out_dir)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "evaluate")
     device = choose_device(args.device)
     ckpt = load_checkpoint(checkpoint)
@@ -94,11 +99,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
         dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources,
                                                normal_decoding=protocols.normal_decoding(
                                                    args.protocol)), args.size)
-        report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
-                                args.amp, args.max_samples, not args.no_progress, desc=label,
-                                batch_size=args.batch_size, protocol=args.protocol,
-                                on_prediction=picture_writer(args.out_dir / "pictures", label,
-                                                             args.pictures, args.figure_format))
+        size = "x".join(map(str, args.size)) if args.size else "native-size"
+        with smaller_size_on_out_of_memory(f"{size} images of --data {name}={path}"):
+            report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
+                                    args.amp, args.max_samples, not args.no_progress,
+                                    desc=label, batch_size=args.batch_size,
+                                    protocol=args.protocol,
+                                    on_prediction=picture_writer(args.out_dir / "pictures",
+                                                                 label, args.pictures,
+                                                                 args.figure_format))
         if not report.summary.get("all", {}).get("images"):
             raise ValueError(f"--data {name}={path}: no image has ground truth to score "
                              f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "

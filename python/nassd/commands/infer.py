@@ -26,6 +26,7 @@ from nassd.models.inference import (FastInference, fast_inference, format_stage_
 from nassd.mvs.view_outputs import write_outputs
 from nassd.pictures.figures import add_format_option
 from nassd.runtime.distributed import choose_device
+from nassd.runtime.user_errors import smaller_size_on_out_of_memory, writable_dir
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.training.config import parse_size
 from nassd.training.shipped import checkpoint_or_shipped
@@ -60,6 +61,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_infer(args: argparse.Namespace) -> int:
+    writable_dir(args.out_dir)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "infer")
     if args.scene is not None:
         sample = sample_from_scene(args.scene, args.ref_frame, args.src_frames)
@@ -79,7 +81,9 @@ def run_infer(args: argparse.Namespace) -> int:
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
     if args.fast:
         model = fast_inference(model, device)
-    output = run_model(model, batch, args.amp, return_probability=True)
+    height, width = sample["ref_image"].shape[-2:]
+    with smaller_size_on_out_of_memory(f"{height}x{width} images"):
+        output = run_model(model, batch, args.amp, return_probability=True)
     if isinstance(model, FastInference):
         print(f"time per stage (includes compilation): {format_stage_times(model.stage_times(0))}")
     written = write_outputs(args.out_dir, sample, output,

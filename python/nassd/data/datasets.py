@@ -17,6 +17,7 @@ import torch
 
 from nassd.data import (Compose, DemonDataset, Kitti2015Dataset, PhotometricJitter,
                         RandomScaleCrop, ScanNetDataset, SceneFlowDataset)
+from nassd.data.demon import scene_list
 from nassd.data.resample import pad_sample, resize_sample
 from nassd.data.scannet_pairs import NASScanNetDataset, nas_pair_list_path
 
@@ -27,8 +28,7 @@ def demon_scenes(root: Path, split: str) -> list[Path]:
     """Scene folders of a DeMoN-layout root: those in ``<split>.txt``, else every sub-folder
     holding a ``cam.txt`` (as in a folder of samples), else the root itself if it is a scene."""
     if (root / f"{split}.txt").is_file():
-        names = [n.strip() for n in (root / f"{split}.txt").read_text().splitlines() if n.strip()]
-        return [root / n for n in names]
+        return scene_list(root, split)
     if (root / "cam.txt").is_file():
         return [root]
     scenes = sorted(p for p in root.iterdir() if (p / "cam.txt").is_file())

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from nassd.data.demon import read_scene
+from nassd.data.demon import read_scene, scene_list
 from nassd.data.io import read_npy
 from nassd.data.normal_files import nas_normal_path, write_nas_normal
 from nassd.data.normals import normals_from_depth
@@ -21,16 +21,16 @@ def prepare_normals(data_dir: Path, window: int = 7, overwrite: bool = False,
                     progress: bool = True) -> int:
     """Write the normal maps of every listed scene's frames; returns how many were written
     (existing files are kept unless ``overwrite``)."""
-    names = []
+    scene_dirs = []
     for split in ("train", "test"):
-        list_file = data_dir / f"{split}.txt"
-        if list_file.is_file():
-            names += [n.strip() for n in list_file.read_text().splitlines() if n.strip()]
-    if not names:
+        if (data_dir / f"{split}.txt").is_file():
+            scene_dirs += scene_list(data_dir, split)  # names that leave data_dir are refused
+    if not scene_dirs:
         raise FileNotFoundError(f"{data_dir}: no scenes in train.txt or test.txt")
     written = 0
-    for name in tqdm(sorted(set(names)), desc="scenes", unit="scene", disable=not progress):
-        scene = read_scene(data_dir / name)
+    for scene_dir in tqdm(sorted(set(scene_dirs)), desc="scenes", unit="scene",
+                          disable=not progress):
+        scene = read_scene(scene_dir)
         K = torch.from_numpy(scene.K)
         for frame in scene.frames:
             out = nas_normal_path(scene.path, frame)

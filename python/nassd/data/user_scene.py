@@ -12,6 +12,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from nassd.data.camera_checks import check_intrinsics, check_rigid
 from nassd.data.demon import read_scene
 from nassd.data.geometry import relative_pose
 from nassd.data.io import read_matrix, read_text_rows
@@ -19,14 +20,18 @@ from nassd.data.sample import load_image
 
 
 def read_pose(path: str | Path) -> torch.Tensor:
-    """A (4, 4) ``src_T_ref`` from a text file of a 4x4 or 3x4 matrix; must be finite."""
+    """A (4, 4) ``src_T_ref`` from a text file of a 4x4 or 3x4 matrix; must be finite and
+    rigid (a rotation and a translation; a 4x4's last row (0, 0, 0, 1))."""
     rows = read_text_rows(path, 4)
     if rows.shape[0] not in (3, 4) or not np.isfinite(rows).all():
         raise ValueError(f"{path}: expected a finite 4x4 or 3x4 pose matrix, got "
                          f"{rows.shape[0]} rows")
+    if rows.shape[0] == 4 and not np.array_equal(rows[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{path}: the last row of a 4x4 pose must be 0 0 0 1, got "
+                         f"{' '.join(f'{v:g}' for v in rows[3])}")
     pose = np.eye(4)
     pose[:rows.shape[0]] = rows
-    return torch.from_numpy(pose).float()
+    return torch.from_numpy(check_rigid(pose, str(path))).float()
 
 
 def load_sources(paths: list, ref_path, ref_image: torch.Tensor) -> torch.Tensor:
@@ -48,7 +53,7 @@ def sample_from_files(ref: Path, srcs: list[Path], K_path: Path, poses: list[Pat
                          "one src_T_ref pose file per source image")
     ref_image = load_image(ref)
     src_images = load_sources(srcs, ref, ref_image)
-    K = torch.from_numpy(read_matrix(K_path, (3, 3))).float()
+    K = torch.from_numpy(check_intrinsics(read_matrix(K_path, (3, 3)), str(K_path))).float()
     return {"ref_image": ref_image, "src_images": src_images, "K": K,
             "src_T_ref": torch.stack([read_pose(p) for p in poses])}
 

@@ -28,6 +28,7 @@ from typing import Optional
 import torch
 from tqdm import tqdm
 
+from nassd.data.paths import path_under
 from nassd.data.ply import write_ply
 from nassd.data.view_selection import covisibility_scores, select_covisible_views
 from nassd.models.inference import run_model, to_device
@@ -35,6 +36,7 @@ from nassd.mvs import colmap
 from nassd.mvs.fusion import fuse_depth_maps
 from nassd.mvs.view_outputs import write_outputs
 from nassd.pictures.cloud_preview import render_cloud_preview
+
 
 def predict_views(model, samples: list[dict], device: torch.device, amp: str, batch_size: int,
                   on_view, progress: bool = True) -> None:
@@ -99,6 +101,10 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
         model_dir, image_dir = colmap.undistort_model(model_dir, image_dir,
                                                       out_dir / "undistorted")
     views = colmap.read_colmap_model(model_dir, image_dir)
+    # Checked before any view is written: "...png" is a name inside image_dir, but its folder
+    # "views/.." is not inside views/.
+    view_dirs = [path_under(out_dir / "views", Path(name).with_suffix(""),
+                            f"{model_dir}: image {name!r}") for name in views.names]
     print(f"{len(views)} of {len(names)} images registered, {len(views.points)} sparse points")
     lap("sfm")
 
@@ -120,7 +126,7 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
     def on_view(i: int, output) -> None:
         sample, scale = prepared[i]
         output = _scaled(output, scale)
-        write_outputs(out_dir / "views" / Path(views.names[i]).with_suffix(""), sample, output,
+        write_outputs(view_dirs[i], sample, output,
                       config.model.num_planes * config.model.mindepth / scale)
         depths[i] = output.final_depth[0, 0]
         if normals is not None:
