@@ -60,3 +60,42 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
               if line.startswith("property")]
     vertex = np.frombuffer(data, dtype=fields, count=count, offset=end + len("end_header\n"))
     return {name: vertex[name] for name, _ in fields}
+
+
+def read_mesh_ply(path: str | Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The vertex properties and the (M, 3) int64 triangles of a binary little-endian PLY mesh
+    (as COLMAP's Poisson and Delaunay meshing write them: ``element vertex`` with float and
+    uchar properties, then ``element face`` with one ``property list <count> <index>``)."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise ValueError(f"{path}: not a PLY file")
+    header = data[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: only binary little-endian PLY files are read")
+    kinds = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1",
+             "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4"}
+    elements: list[tuple[str, int, list[str]]] = []
+    for line in header:
+        words = line.split()
+        if words[:1] == ["element"]:
+            elements.append((words[1], int(words[2]), []))
+        elif words[:1] == ["property"]:
+            elements[-1][2].append(line)
+    offset, vertex, faces = end + len("end_header\n"), {}, np.zeros((0, 3), np.int64)
+    for name, count, properties in elements:
+        if name == "vertex":
+            fields = [(p.split()[2], kinds[p.split()[1]]) for p in properties]
+            array = np.frombuffer(data, dtype=fields, count=count, offset=offset)
+            vertex = {field: array[field] for field, _ in fields}
+        elif name == "face" and len(properties) == 1 and properties[0].split()[1] == "list":
+            _, _, count_kind, index_kind, _ = properties[0].split()
+            record = np.dtype([("n", kinds[count_kind]), ("v", kinds[index_kind], 3)])
+            array = np.frombuffer(data, dtype=record, count=count, offset=offset)
+            if count and (array["n"] != 3).any():
+                raise ValueError(f"{path}: only triangle meshes are read")
+            faces = array["v"].astype(np.int64)
+        else:
+            raise ValueError(f"{path}: cannot read the PLY element {name!r}")
+        offset += array.nbytes
+    return vertex, faces
