@@ -164,3 +164,39 @@ def test_photos_to_a_fused_cloud_with_sfm(sfm_run):
     assert width == 160 and height % 4 == 0 and 100 <= height <= 120   # undistortion crops
     assert {"nx", "red"} <= set(read_ply(out / "fused.ply"))
     assert (out / "preview.png").is_file() and (out / "sparse" / "0").is_dir()
+
+
+def test_colmap_workspace_of_the_maps_colmaps_fusion_and_a_mesh(posed_photos, checkpoint,
+                                                                tmp_path, monkeypatch):
+    from functools import partial
+
+    from nassd.colmap_workspace import poisson_mesh
+    from nassd.data.colmap_dense import read_depth_map, read_normal_map
+    from nassd.ply import read_mesh_ply
+
+    images, model = posed_photos
+    out = tmp_path / "out"
+    # the untrained model's few fused points hold a surface only untrimmed, at a coarse octree
+    monkeypatch.setattr("nassd.colmap_route.poisson_mesh", partial(poisson_mesh, depth=6,
+                                                                   trim=0))
+    assert run_cli("reconstruct", images, out, "--colmap", model, "--checkpoint", checkpoint,
+                   "--ops", "reference", "--device", "cpu", "--num-sources", 2,
+                   "--batch-size", 4, "--no-progress", "--colmap-workspace", "--mesh") == 0
+    dense = out / "dense"
+    views = read_colmap_model(dense / "sparse", dense / "images")
+    assert views.names == [f"photo_{i}.png" for i in range(VIEWS)]
+    for name in views.names:
+        view_dir = out / "views" / name.removesuffix(".png")
+        maps = dense / "stereo"
+        assert np.allclose(read_depth_map(maps / "depth_maps" / f"{name}.geometric.bin"),
+                           np.load(view_dir / "depth.npy"))
+        assert np.allclose(read_normal_map(maps / "normal_maps" / f"{name}.geometric.bin"),
+                           np.load(view_dir / "normal.npy"), atol=1e-5)
+    lines = (dense / "stereo" / "patch-match.cfg").read_text().splitlines()
+    assert len(lines) == 2 * VIEWS and all(len(line.split(", ")) == 2 for line in lines[1::2])
+    timings = json.loads((out / "timings.json").read_text())
+    assert "colmap_fusion" in timings["seconds"]
+    assert timings["colmap_fused_points"] == len(read_ply(dense / "fused.ply")["x"])
+    assert (dense / "preview.png").is_file()
+    assert timings["mesh_faces"] == len(read_mesh_ply(out / "meshed-poisson.ply")[1]) > 0
+    assert "mesh" in timings["seconds"] and (out / "mesh_preview.png").is_file()

@@ -8,6 +8,9 @@ Stages (each timed, the times printed and written to ``timings.json``):
    view's sparse points, images resized for the network (data/colmap.py).
 3. ``depth``: depth, normals and confidence of every view from the checkpoint, batched.
 4. ``fusion``: pixels that agree with ``--min-views`` sources, fused into one cloud (fusion.py).
+5. ``colmap_fusion`` (``--colmap-workspace``): the maps as a COLMAP dense workspace in
+   ``OUT_DIR/dense/``, fused by COLMAP's stereo fusion; ``mesh`` (``--mesh``): a Poisson mesh of
+   the fused cloud (colmap_route.py).
 
 Outputs::
 
@@ -15,6 +18,7 @@ Outputs::
                               (as nassd infer; depths in the SfM model's units)
     OUT_DIR/fused.ply         the fused cloud in the model's world frame, colours and normals
     OUT_DIR/preview.png       a picture of the cloud and the cameras
+    OUT_DIR/dense/, OUT_DIR/meshed-poisson.ply, OUT_DIR/mesh_preview.png   (colmap_route.py)
 """
 
 from __future__ import annotations
@@ -88,6 +92,12 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                         help="agreement: relative depth difference below this (default 0.01)")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="fuse only pixels of at least this confidence")
+    parser.add_argument("--colmap-workspace", action="store_true",
+                        help="also write the maps as a COLMAP dense workspace, OUT_DIR/dense/, "
+                             "and fuse them with COLMAP's stereo fusion (dense/fused.ply)")
+    parser.add_argument("--mesh", action="store_true",
+                        help="Poisson mesh of the fused cloud (COLMAP's with --colmap-workspace) "
+                             "into OUT_DIR/meshed-poisson.ply, with mesh_preview.png")
     add_run_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="SfM's random seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -171,9 +181,15 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     write_ply(out_dir / "fused.ply", cloud.points, cloud.colors, cloud.normals)
     render_cloud_preview(out_dir / "preview.png", cloud.points, cloud.colors, views.poses)
     lap("fusion")
+    summary = {}
+    if args.colmap_workspace or args.mesh:
+        from .colmap_route import run_colmap_stages
+        summary = run_colmap_stages(out_dir, views, model_dir, depths, normals, K, sources,
+                                    confidence >= args.min_confidence, args.colmap_workspace,
+                                    args.mesh, lap)
     (out_dir / "timings.json").write_text(json.dumps(
         {"images": len(names), "registered": len(views), "size": list(size),
-         "seconds": timings}, indent=2))
+         "seconds": timings, **summary}, indent=2))
     print(f"wrote {out_dir / 'fused.ply'} ({len(cloud.points):,} points, agreeing with "
           f">= {min_views} of {num_sources} sources) and {out_dir / 'preview.png'}")
     return 0
