@@ -115,12 +115,17 @@ def stereo_fusion(workspace: PathLike, output: PathLike, max_reprojection: float
     return fused.num_points3D()
 
 
-def poisson_mesh(cloud: PathLike, mesh: PathLike, depth: int = 11, trim: float = 10.0,
+def poisson_mesh(cloud: PathLike, mesh: PathLike, depth: int = 10, trim: float = 7.0,
                  threads: Optional[int] = None) -> Path:
     """COLMAP's screened Poisson surface of an oriented cloud (a PLY with normals) into the PLY
-    ``mesh``. ``depth``: the octree depth (COLMAP's default 13 resolves finer detail than a
-    cloud of network-resolution maps holds, at many times the time); ``trim``: the density
-    below which faces are cut away (COLMAP's 10)."""
+    ``mesh``.
+
+    ``depth``: the octree depth; ``trim``: faces where the points' density is under it are cut
+    away. COLMAP's defaults (13, 10) suit its clouds of full-resolution maps; a cloud of maps
+    at the network's resolution is far thinner: on the rendered sequence of
+    ``bench/reconstruct_sequence.py`` (18 k points) trim 10 cut away every face, 7 kept the
+    surface, and depths 10 and 11 gave the same mesh.
+    """
     pycolmap = _require_pycolmap()
     options = pycolmap.PoissonMeshingOptions(depth=depth, trim=trim,
                                              num_threads=threads or torch.get_num_threads())
