@@ -17,7 +17,7 @@ from nassd.data.io import write_rgb
 from nassd.data.synthetic_photo import render_sequence
 from nassd.metrics import depth_metrics
 from nassd.mesh_preview import render_mesh_preview
-from nassd.ply import read_mesh_ply, read_ply
+from nassd.ply import read_mesh_ply, read_ply, write_ply
 
 _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
 
@@ -164,6 +164,10 @@ def test_workspace_errors_name_the_argument(true_views, tmp_path):
         write_dense_workspace(tmp_path, views, model, depths, normals[:, :2], others(VIEWS))
     with pytest.raises(ValueError, match="sources must list"):
         write_dense_workspace(tmp_path, views, model, depths, normals, [[4]] * VIEWS)
+    few = np.ones((4, 3), np.float32)
+    write_ply(tmp_path / "few.ply", few, few.astype(np.uint8), few)
+    with pytest.raises(ValueError, match="at least 32 points, this one has 4"):
+        poisson_mesh(tmp_path / "few.ply", tmp_path / "mesh.ply")
 
 
 def true_samples(sequence, size=None) -> dict:

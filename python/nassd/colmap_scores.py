@@ -49,8 +49,9 @@ def score_workspace_maps(workspace: str | Path, samples: Mapping[str, dict],
         input_type: ``"geometric"`` or ``"photometric"`` maps.
     Returns:
         ``{"summary": {group: {metric: value, "images": n}}, "rows": [per image]}``, the
-        groups and metrics of ``nassd evaluate``; every row and the ``"all"`` summary carry
-        ``coverage``, the share of scored ground-truth pixels that the map has a depth for.
+        groups and metrics of ``nassd evaluate``; every row carries its view's ``coverage``,
+        the share of its scored ground-truth pixels that the map has a depth for, and the
+        ``"all"`` summary the share over all views' pixels.
     """
     if not samples:
         raise ValueError("score_workspace_maps: no samples to score")

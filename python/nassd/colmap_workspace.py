@@ -31,8 +31,12 @@ import torch
 from .data.colmap import ColmapViews, _load_reconstruction, _require_pycolmap
 from .data.colmap_dense import depth_for_colmap, normals_for_colmap, write_array
 from .data.io import PathLike
+from .ply import read_ply
 
 INPUT_TYPE = "geometric"
+# pycolmap 4.2.1's Poisson meshing crashed the process (in its surface trimmer) on clouds of 1
+# and 4 points, not on 6 to 100; a cloud of fewer than this holds no surface worth meshing.
+MIN_MESH_POINTS = 32
 
 
 def map_path(workspace: PathLike, kind: str, name: str, input_type: str = INPUT_TYPE) -> Path:
@@ -127,11 +131,16 @@ def poisson_mesh(cloud: PathLike, mesh: PathLike, depth: int = 10, trim: float =
     surface, and depths 10 and 11 gave the same mesh.
     """
     pycolmap = _require_pycolmap()
+    vertex = read_ply(cloud)
+    if "nx" not in vertex or len(vertex["x"]) < MIN_MESH_POINTS:
+        raise ValueError(f"{cloud}: Poisson meshing needs a cloud with normals of at least "
+                         f"{MIN_MESH_POINTS} points, this one has {len(vertex['x'])}"
+                         + ("" if "nx" in vertex else " and no normals"))
     options = pycolmap.PoissonMeshingOptions(depth=depth, trim=trim,
                                              num_threads=threads or torch.get_num_threads())
     mesh = Path(mesh)
     mesh.parent.mkdir(parents=True, exist_ok=True)
     pycolmap.poisson_meshing(Path(cloud), mesh, options)
     if not mesh.is_file():
-        raise RuntimeError(f"Poisson meshing of {cloud} wrote no mesh (too few points?)")
+        raise ValueError(f"Poisson meshing of {cloud} wrote no mesh (too few points?)")
     return mesh
