@@ -23,10 +23,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
-import time
 import torch
 
 from nassd.checkpoint import save_checkpoint

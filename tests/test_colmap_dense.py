@@ -203,3 +203,18 @@ def test_workspace_maps_are_scored_by_the_packages_metrics(true_views, tmp_path)
     assert half["summary"]["all"]["abs_rel"] == pytest.approx(0.05, rel=1e-4)
     with pytest.raises(ValueError, match="scale must be a positive number"):
         score_workspace_maps(workspace, true_samples(sequence), (0.1, 100.0), scale=0.0)
+
+
+def test_a_model_without_normals_gets_normals_fitted_to_its_depth(true_views, tmp_path):
+    from nassd.colmap_route import run_colmap_stages
+
+    sequence, views, model = true_views
+    laps = []
+    summary = run_colmap_stages(tmp_path, views, model, torch.from_numpy(sequence["depths"]),
+                                None, torch.from_numpy(sequence["K"]).expand(VIEWS, 3, 3),
+                                others(VIEWS), torch.ones(VIEWS, HEIGHT, WIDTH, dtype=torch.bool),
+                                workspace=True, mesh=False, lap=laps.append)
+    assert laps == ["colmap_fusion"] and summary["colmap_fused_points"] > 500
+    fitted = read_normal_map(map_path(tmp_path / "dense", "normal", "001.png"))
+    cosine = (torch.from_numpy(fitted) * torch.from_numpy(sequence["normals"][1])).sum(0)
+    assert float(cosine[cosine != 0].median()) > np.cos(np.radians(5))
