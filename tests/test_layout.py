@@ -5,7 +5,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "python" / "nassd"
 # Folder -> floor. Folders on one floor are independent of each other.
-FLOORS = {"": 0, "runtime": 0, "models": 1, "data": 1, "pictures": 2, "evaluation": 3, "mvs": 3,
+FLOORS = {"": 0, "runtime": 0, "models": 1, "data": 1, "pictures": 2, "evaluation": 3, "mvs": 4,
           "training": 4, "commands": 5, "cli": 6}
 
 

@@ -43,6 +43,12 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                         help="agreement: relative depth difference below this (default 0.01)")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="fuse only pixels of at least this confidence")
+    parser.add_argument("--colmap-workspace", action="store_true",
+                        help="also write the maps as a COLMAP dense workspace, OUT_DIR/dense/, "
+                             "and fuse them with COLMAP's stereo fusion (dense/fused.ply)")
+    parser.add_argument("--mesh", action="store_true",
+                        help="Poisson mesh of the fused cloud (COLMAP's with --colmap-workspace) "
+                             "into OUT_DIR/meshed-poisson.ply, with mesh_preview.png")
     add_run_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="SfM's random seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -63,5 +69,6 @@ def run_reconstruct(args: argparse.Namespace) -> int:
                 max_reprojection=args.max_reprojection,
                 max_relative_depth=args.max_relative_depth,
                 min_confidence=args.min_confidence, amp=args.amp, seed=args.seed,
+                colmap_workspace=args.colmap_workspace, mesh=args.mesh,
                 progress=not args.no_progress)
     return 0

@@ -8,6 +8,9 @@ Stages (each timed, the times printed and written to ``timings.json``):
    view's sparse points, images resized for the network (mvs/colmap.py).
 3. ``depth``: depth, normals and confidence of every view from the checkpoint, batched.
 4. ``fusion``: pixels that agree with ``--min-views`` sources, fused into one cloud (mvs/fusion.py).
+5. ``colmap_fusion`` (``colmap_workspace=True``): the maps as a COLMAP dense workspace in
+   ``OUT_DIR/dense/``, fused by COLMAP's stereo fusion; ``mesh`` (``mesh=True``): a Poisson mesh
+   of the fused cloud (mvs/colmap_route.py).
 
 Outputs::
 
@@ -15,6 +18,8 @@ Outputs::
                               (as nassd infer; depths in the SfM model's units)
     OUT_DIR/fused.ply         the fused cloud in the model's world frame, colours and normals
     OUT_DIR/preview.png       a picture of the cloud and the cameras
+    OUT_DIR/dense/, OUT_DIR/meshed-poisson.ply, OUT_DIR/mesh_preview.png   (mvs/colmap_route.py)
+    OUT_DIR/dense/, OUT_DIR/meshed-poisson.ply, OUT_DIR/mesh_preview.png   (colmap_route.py)
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from nassd.data.ply import write_ply
 from nassd.data.view_selection import covisibility_scores, select_covisible_views
 from nassd.models.inference import run_model, to_device
 from nassd.mvs import colmap
+from nassd.mvs.colmap_route import run_colmap_stages
 from nassd.mvs.fusion import fuse_depth_maps
 from nassd.mvs.view_outputs import write_outputs
 from nassd.pictures.cloud_preview import render_cloud_preview
@@ -77,11 +83,13 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
                 size: Optional[tuple[int, int]] = None, max_size: int = 640,
                 batch_size: int = 1, min_views: int = 2, max_reprojection: float = 1.0,
                 max_relative_depth: float = 0.01, min_confidence: float = 0.0,
-                amp: str = "none", seed: int = 0, progress: bool = True) -> dict:
+                amp: str = "none", seed: int = 0, colmap_workspace: bool = False,
+                mesh: bool = False, progress: bool = True) -> dict:
     """Photos in ``images`` -> the outputs listed in the module docstring, under ``out_dir``.
 
     ``net`` is a model on ``device`` and ``config`` its :class:`~nassd.training.TrainConfig`
-    (its plane range); ``colmap_model`` an existing COLMAP model folder instead of running SfM.
+    (its plane range); ``colmap_model`` an existing COLMAP model folder instead of running SfM;
+    ``colmap_workspace`` and ``mesh`` add the stages 5 of the module docstring.
     Returns what ``timings.json`` holds: image counts, network size, seconds per stage.
     """
     names = check_images(images)
@@ -145,6 +153,10 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
     lap("fusion")
     summary = {"images": len(names), "registered": len(views), "size": list(size),
                "seconds": timings}
+    if colmap_workspace or mesh:
+        summary.update(run_colmap_stages(out_dir, views, model_dir, depths, normals, K, sources,
+                                         confidence >= min_confidence, colmap_workspace, mesh,
+                                         lap))
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2))
     print(f"wrote {out_dir / 'fused.ply'} ({len(cloud.points):,} points, agreeing with "
           f">= {min_views} of {num_sources} sources) and {out_dir / 'preview.png'}")
