@@ -16,6 +16,9 @@ from typing import Any, Optional
 
 import yaml
 
+from .atomic import atomic_write
+from .config_checks import check_ranges, check_types, coerce_setting, field_default
+
 DATASETS = ("synthetic", "demon", "scannet", "sceneflow", "kitti")
 AMP_MODES = ("none", "bf16", "fp16")
 SCHEDULES = ("constant", "cosine", "step")
@@ -151,6 +154,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first setting that cannot work."""
+        check_types(self)
+        check_ranges(self)
         checks = [
             (self.model.stage in (1, 2), f"model.stage must be 1 or 2, got {self.model.stage}"),
             (self.data.dataset in DATASETS,
@@ -183,7 +188,8 @@ class TrainConfig:
 
 
 def config_from_dict(values: dict, where: str = "config") -> TrainConfig:
-    """A :class:`TrainConfig` from a nested dict; unknown keys raise ``ValueError`` naming them."""
+    """A :class:`TrainConfig` from a nested dict; unknown keys and values of the wrong type
+    raise ``ValueError`` naming them."""
     return _build(TrainConfig, values or {}, where)
 
 
@@ -234,10 +240,15 @@ def parse_set_option(text: str) -> tuple[str, Any]:
 
 
 def save_config(config: TrainConfig, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    """Write the configuration as YAML, atomically (a full disk is ``atomic.DiskFullError``)."""
+    with atomic_write(path, "w") as file:
+        file.write(yaml.safe_dump(config.to_dict(), sort_keys=False))
 
 
-def _build(cls, values: dict, where: str):
+def _build(cls, values: dict, where: str, prefix: str = "", source: Optional[str] = None):
+    # where: the section for messages ("file: model"); prefix: the section as a dotted key
+    # ("model."); source: the file or checkpoint the values come from, named in type errors.
+    source = where if source is None else source
     if not isinstance(values, dict):
         raise ValueError(f"{where}: expected a mapping, got {type(values).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -247,20 +258,14 @@ def _build(cls, values: dict, where: str):
                          f"(known: {', '.join(fields)})")
     kwargs = {}
     for name, value in values.items():
-        default = _default(fields[name])
+        default = field_default(fields[name])
         if dataclasses.is_dataclass(default):
-            kwargs[name] = _build(type(default), value, f"{where}: {name}")
-        elif isinstance(value, list):
-            kwargs[name] = tuple(value)           # YAML lists are the tuple fields
+            kwargs[name] = _build(type(default), value, f"{where}: {name}", f"{prefix}{name}.",
+                                  source)
         else:
-            kwargs[name] = value
+            kwargs[name] = coerce_setting(value, fields[name], f"{prefix}{name}",
+                                          "" if source in ("config", "overrides") else source)
     return cls(**kwargs)
-
-
-def _default(f: dataclasses.Field):
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
-    return f.default
 
 
 def _plain(value):
