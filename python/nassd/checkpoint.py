@@ -11,13 +11,17 @@ A checkpoint is a dict saved with ``torch.save``::
 It holds only tensors and plain Python values, so it loads with ``weights_only=True``.
 Writes are atomic (atomic.py): a crash leaves either the old file or the new one, never half of
 one. The checksum catches what the file format does not: bytes changed on the disk or in a copy
-load as other weights without it. Version 1 files (no checksum) still load, unverified.
+load as other weights without it. Version 1 files (written before checksums) cannot be
+verified: they are refused unless the environment variable :data:`TRUST_UNVERIFIED` is ``1``,
+and then load with a warning (a resumed run writes version 2). A file that carries a checksum
+is verified whatever its version says.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import os
 import random
 import re
 import warnings
@@ -33,6 +37,8 @@ FORMAT = "nassd-checkpoint"
 VERSION = 2
 _READABLE_VERSIONS = (1, 2)
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
+# The opt-in to load version-1 checkpoints, which have no checksum.
+TRUST_UNVERIFIED = "NASSD_TRUST_UNVERIFIED_CHECKPOINTS"
 
 
 class CheckpointError(RuntimeError):
@@ -113,11 +119,28 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     for key in ("config", "model", "step") + (("checksum",) if ckpt["version"] >= 2 else ()):
         if key not in ckpt:
             raise CheckpointError(f"checkpoint {path} lacks its {key!r} entry")
-    if ckpt["version"] >= 2 and state_checksum(ckpt) != ckpt["checksum"]:
-        raise CheckpointError(f"checkpoint {path} is damaged: its contents do not match the "
-                              "checksum stored when it was written (bytes changed on the disk "
-                              "or in a copy)")
+    if "checksum" in ckpt:
+        if state_checksum(ckpt) != ckpt["checksum"]:
+            raise CheckpointError(f"checkpoint {path} is damaged: its contents do not match the "
+                                  "checksum stored when it was written (bytes changed on the "
+                                  "disk or in a copy)")
+    else:
+        _check_unverified(path)
+    step = ckpt["step"]
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise CheckpointError(f"checkpoint {path} has step {step!r}: expected an integer >= 0 "
+                              "(the optimizer steps it was trained for)")
     return ckpt
+
+
+def _check_unverified(path: Path) -> None:
+    """A version-1 checkpoint: no checksum says whether its bytes are the ones written."""
+    message = (f"checkpoint {path} has format version 1, written without a checksum: changed "
+               "bytes in it would load as other weights")
+    if os.environ.get(TRUST_UNVERIFIED) != "1":
+        raise CheckpointError(f"{message}; if you trust the file, set {TRUST_UNVERIFIED}=1 to "
+                              "load it (a resumed run then writes checksummed checkpoints)")
+    warnings.warn(f"{message}; loading it unverified ({TRUST_UNVERIFIED}=1)", stacklevel=3)
 
 
 def capture_rng_state() -> dict:
