@@ -161,6 +161,17 @@ class DemonDataset(torch.utils.data.Dataset):
         return len(self.samples)
 
     def __getitem__(self, index: int) -> dict:
+        try:
+            return self._sample(index)
+        except torch.linalg.LinAlgError as error:  # K^-1 of view selection and normals
+            scene, ref, _ = self.samples[index]
+            raise ValueError(
+                f"{scene.path / 'cam.txt'}: K cannot be inverted (fx={scene.K[0, 0]:g}, "
+                f"fy={scene.K[1, 1]:g}), so the pixels of frame {scene.frames[ref]} (sample "
+                f"#{index}) have no rays; fx and fy must be non-zero focal lengths in "
+                "pixels") from error
+
+    def _sample(self, index: int) -> dict:
         scene, ref, candidates = self.samples[index]
         ref_image = load_image(scene.images[ref])
         size = tuple(ref_image.shape[-2:])
