@@ -37,9 +37,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import (CheckpointManager, capture_rng_state, latest_checkpoint,
-                         load_checkpoint, newest_intact_checkpoint, nonfinite_entry,
-                         restore_rng_state)
+from .checkpoint import (CheckpointError, CheckpointManager, capture_rng_state,
+                         latest_checkpoint, load_checkpoint, newest_intact_checkpoint,
+                         nonfinite_entry, restore_rng_state)
 from .config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides, config_from_dict,
                      load_config, parse_set_option, parse_size, save_config)
 from .datasets import (AugmentedDataset, ResizedDataset, SampleStream, build_dataset,
@@ -53,6 +53,7 @@ from .memory_plan import plan_checkpointing
 from .models.inference import to_channels_last_3d
 from .precision import autocast, grad_scaler
 from .progress import TrainProgress
+from .run_folder import locked_run_folder, run_folder_error
 
 # Settings a resumed run may change; everything else comes from the checkpoint, so that the
 # continuation is the same run.
@@ -148,6 +149,13 @@ def resolve_resume(config: TrainConfig, resume: str) -> tuple[TrainConfig, dict,
     return config_from_dict(saved, f"{path}: config"), ckpt, path
 
 
+def _first_reason(error: Exception, limit: int = 300) -> str:
+    """The first reason of ``load_state_dict``'s many-line error, shortened to ``limit``."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    reason = lines[1] if len(lines) > 1 else (lines or [type(error).__name__])[0]
+    return reason if len(reason) <= limit else reason[:limit - 3] + "..."
+
+
 def _flat(values: dict, prefix: str = "") -> dict:
     out = {}
     for key, value in values.items():
@@ -159,24 +167,28 @@ def _flat(values: dict, prefix: str = "") -> dict:
 
 
 def train(config: TrainConfig, resume: Optional[str] = None, progress: bool = True) -> TrainResult:
-    """Train as ``config`` says; ``resume`` is a checkpoint path or ``"latest"`` (of out_dir)."""
-    ckpt = None
+    """Train as ``config`` says; ``resume`` is a checkpoint path or ``"latest"`` (of out_dir).
+    The main process holds the run folder (run_folder.py) from before it reads a checkpoint
+    there until the run ends."""
+    ckpt = path = None
     config.validate()
-    if resume is not None:
-        config, ckpt, _ = resolve_resume(config, resume)
-    elif latest_checkpoint(Path(config.out_dir) / "checkpoints") is not None:
-        raise ValueError(f"--out-dir {config.out_dir} already holds the checkpoints of a run: "
-                         "continue it with --resume, or choose another --out-dir")
     context = init_distributed(config.device)
     try:
-        return _Trainer(config, context, ckpt, progress).run()
+        with (locked_run_folder(config.out_dir) if context.is_main
+              else contextlib.nullcontext()):
+            if resume is not None:
+                config, ckpt, path = resolve_resume(config, resume)
+            elif latest_checkpoint(Path(config.out_dir) / "checkpoints") is not None:
+                raise ValueError(f"--out-dir {config.out_dir} already holds the checkpoints of "
+                                 "a run: continue it with --resume, or choose another --out-dir")
+            return _Trainer(config, context, ckpt, progress, path).run()
     finally:
         shutdown_distributed(context)
 
 
 class _Trainer:
     def __init__(self, config: TrainConfig, context: DistContext, ckpt: Optional[dict],
-                 progress: bool):
+                 progress: bool, ckpt_path: Optional[Path] = None):
         self.config, self.context, self.progress = config, context, progress
         self.device = context.device
         self.out_dir = Path(config.out_dir)
@@ -201,9 +213,20 @@ class _Trainer:
         per_step = config.data.batch_size * config.accumulate
         stream = SampleStream(len(dataset), config.seed, context.rank, context.world,
                               skip=self.start_step * per_step)
+        if config.data.batch_size > stream.per_epoch:
+            # A batch would hold samples twice (and a huge one takes minutes to build).
+            raise ValueError(
+                f"data.batch_size (--batch-size) {config.data.batch_size} is larger than the "
+                f"{stream.per_epoch} training samples of data set {config.data.dataset!r} at "
+                f"{config.data.path}" + (" per process" if context.world > 1 else "")
+                + f": use at most {stream.per_epoch}")
         self.loader = torch.utils.data.DataLoader(
             dataset, batch_size=config.data.batch_size, sampler=stream,
-            num_workers=config.data.workers, pin_memory=self.device.type == "cuda")
+            num_workers=config.data.workers, pin_memory=self.device.type == "cuda",
+            # Its own generator: an iterator draws its workers' base seed from it, and from
+            # the global RNG without one, which a resumed run would then draw once more than
+            # the uninterrupted run (its saved RNG states would differ).
+            generator=torch.Generator().manual_seed(config.seed + context.rank))
         self.val_data = self._validation_data() if context.is_main else None
 
         if self.device.type == "cuda":
@@ -236,7 +259,7 @@ class _Trainer:
                                config.loss.lambda_z, config.loss.lambda_n, config.loss.lambda_c,
                                ops=config.ops)
         if ckpt is not None:
-            self._restore(ckpt)
+            self._restore(ckpt, ckpt_path or Path("checkpoint"))
 
     def _checkpointing(self) -> Optional[bool]:
         """Unset on a GPU: off when the step fits the card without it (nassd.memory_plan), the
@@ -265,12 +288,22 @@ class _Trainer:
             raise ValueError(f"--val-every needs the {data.val_split!r} split: {error}") from error
         return ResizedDataset(base)
 
-    def _restore(self, ckpt: dict) -> None:
-        self.model.load_state_dict(ckpt["model"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.scheduler.load_state_dict(ckpt["scheduler"])
-        if self.scaler is not None and ckpt.get("scaler"):
-            self.scaler.load_state_dict(ckpt["scaler"])
+    def _restore(self, ckpt: dict, path: Path) -> None:
+        try:
+            self.model.load_state_dict(ckpt["model"])
+        except RuntimeError as error:
+            raise CheckpointError(f"checkpoint {path}: its weights do not fit the model of its "
+                                  f"own config ({_first_reason(error)}); it cannot be "
+                                  "resumed") from error
+        try:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+            if self.scaler is not None and ckpt.get("scaler"):
+                self.scaler.load_state_dict(ckpt["scaler"])
+        except (KeyError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"checkpoint {path}: its optimizer state does not fit the "
+                                  f"model ({str(error).splitlines()[0]}); it cannot be "
+                                  "resumed") from error
         restore_rng_state(ckpt["rng"])
 
     def _state(self, rng: Optional[dict] = None) -> dict:
@@ -334,10 +367,13 @@ class _Trainer:
         result = TrainResult(self.out_dir, self.start_step)
         manager = logger = None
         if main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            save_config(config, self.out_dir / "config.yaml")
-            manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
-            logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
+            try:
+                self.out_dir.mkdir(parents=True, exist_ok=True)
+                save_config(config, self.out_dir / "config.yaml")
+                manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
+                logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
+            except OSError as error:  # a full disk, a folder made read-only meanwhile
+                raise run_folder_error(self.out_dir, error) from error
         bar = TrainProgress(config.steps, self.start_step, config.time_budget,
                             main and self.progress)
         batches = iter(self.loader)
@@ -408,7 +444,28 @@ class _Trainer:
         return self.config.data.batch_size * self.config.accumulate * self.context.world
 
     def _step(self, step: int, batches) -> Optional[dict]:
-        """One optimizer step over ``accumulate`` micro-batches; None if skipped (non-finite)."""
+        """One optimizer step over ``accumulate`` micro-batches; None if skipped (non-finite).
+
+        A step that is skipped or fails leaves every buffer as it was: the forward passes of
+        its micro-batches have already moved BatchNorm's running statistics (to NaN, for a
+        non-finite input), and the next check, or the checkpoint saved on the way out, would
+        find them."""
+        buffers = [b.detach().clone() for b in self.model.buffers()]
+        try:
+            terms = self._update(step, batches)
+        except BaseException:
+            self._restore_buffers(buffers)
+            raise
+        if terms is None:
+            self._restore_buffers(buffers)
+        return terms
+
+    def _restore_buffers(self, saved: list) -> None:
+        with torch.no_grad():
+            for buffer, value in zip(self.model.buffers(), saved):
+                buffer.copy_(value)
+
+    def _update(self, step: int, batches) -> Optional[dict]:
         config = self.config
         self.optimizer.zero_grad(set_to_none=True)
         sums = dict.fromkeys(_TERMS, 0.0)
