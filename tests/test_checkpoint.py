@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from nassd.atomic import atomic_write
-from nassd.checkpoint import (FORMAT, VERSION, CheckpointError, CheckpointManager,
-                              capture_rng_state, latest_checkpoint, load_checkpoint,
-                              newest_intact_checkpoint, restore_rng_state, save_atomic,
-                              state_checksum)
+from nassd.checkpoint import (FORMAT, TRUST_UNVERIFIED, VERSION, CheckpointError,
+                              CheckpointManager, capture_rng_state, latest_checkpoint,
+                              load_checkpoint, newest_intact_checkpoint, restore_rng_state,
+                              save_atomic, save_checkpoint, state_checksum)
 
 
 def _state(step):
@@ -111,3 +111,34 @@ def test_newest_intact_checkpoint_falls_back_past_a_truncated_one(tmp_path):
     (tmp_path / "step_00000001.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="no intact checkpoint.*step_00000001.pt is empty"):
         newest_intact_checkpoint(tmp_path)
+
+
+@pytest.mark.parametrize("step", [-5, 2.5, "3", None])
+def test_a_step_that_is_not_a_count_is_refused(tmp_path, step):
+    # A valid checksum over a bad step: a resumed run would start before step 0 (or crash).
+    path = save_checkpoint({**_state(1), "step": step}, tmp_path / "step_00000001.pt")
+    with pytest.raises(CheckpointError, match=rf"step_00000001.pt has step {step!r}: expected "
+                                              r"an integer >= 0"):
+        load_checkpoint(path)
+
+
+def test_a_version_1_checkpoint_is_refused_unless_trusted(tmp_path, monkeypatch):
+    path = tmp_path / "old.pt"
+    save_atomic({"format": FORMAT, "version": 1, "step": 4, **_state(4)}, path)  # no checksum
+    monkeypatch.delenv(TRUST_UNVERIFIED, raising=False)
+    with pytest.raises(CheckpointError, match=rf"old.pt has format version 1, written without "
+                                              rf"a checksum.*set {TRUST_UNVERIFIED}=1"):
+        load_checkpoint(path)
+    monkeypatch.setenv(TRUST_UNVERIFIED, "1")
+    with pytest.warns(UserWarning, match="old.pt has format version 1.*loading it unverified"):
+        assert load_checkpoint(path)["step"] == 4
+
+
+def test_a_checksum_is_verified_whatever_the_version_says(tmp_path, monkeypatch):
+    # A version-2 file whose version entry was changed to 1 keeps its checksum: it is checked
+    # (and the changed entry fails it), not waved through as an unverifiable old file.
+    monkeypatch.setenv(TRUST_UNVERIFIED, "1")
+    path = tmp_path / "edited.pt"
+    save_atomic({**_checkpoint(1), "version": 1}, path)
+    with pytest.raises(CheckpointError, match="edited.pt is damaged.*checksum"):
+        load_checkpoint(path)

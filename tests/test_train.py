@@ -284,3 +284,63 @@ def test_cudnn_benchmark_is_the_gpu_default_and_a_switch(data_dir, tmp_path):
                            (["--cudnn-benchmark"], True)):
         args = parser.parse_args(["train", "--data-path", str(data_dir), *flag])
         assert config_from_args(args).cudnn_benchmark is expected
+
+
+def test_a_skipped_step_leaves_every_buffer_as_it_was(data_dir, tmp_path, monkeypatch):
+    import nassd.train as train_module
+
+    build = train_module.build_dataset
+
+    class NaNImageAtThirdRead(torch.utils.data.Dataset):
+        """One sample of step 2 (batch size 2: reads 3 and 4) has a NaN image: its forward
+        pass turns BatchNorm's running statistics to NaN before the loss is seen."""
+
+        def __init__(self, base):
+            self.base, self.reads = base, 0
+            self.samples_with_normals = base.samples_with_normals
+
+        def __len__(self):
+            return len(self.base)
+
+        def __getitem__(self, index):
+            self.reads += 1
+            sample = self.base[index]
+            if self.reads == 3:
+                sample = {**sample, "ref_image": torch.full_like(sample["ref_image"],
+                                                                 float("nan"))}
+            return sample
+
+    monkeypatch.setattr(train_module, "build_dataset",
+                        lambda *args, **kwargs: NaNImageAtThirdRead(build(*args, **kwargs)))
+    run = tmp_path / "run"
+    result = train(tiny_config(data_dir, run, steps=3, ckpt_every=1, skip_nonfinite=True,
+                               keep_last=3), progress=False)
+    assert result.skipped == 1 and len(result.losses) == 2 and result.step == 3
+    before = load_checkpoint(run / "checkpoints" / "step_00000001.pt")["model"]
+    after = load_checkpoint(run / "checkpoints" / "step_00000002.pt")["model"]
+    buffers = [name for name in before if "running_" in name or "num_batches" in name]
+    assert buffers
+    for name, value in before.items():   # the buffers and the weights alike
+        assert torch.equal(after[name], value), name
+    final = load_checkpoint(run / "checkpoints" / "step_00000003.pt")["model"]
+    assert not all(torch.equal(final[name], before[name]) for name in buffers)  # step 3 trained
+
+
+def test_a_resumed_run_saves_the_rng_states_of_an_uninterrupted_one(data_dir, tmp_path):
+    train(tiny_config(data_dir, tmp_path / "straight", steps=4), progress=False)
+    train(tiny_config(data_dir, tmp_path / "resumed", steps=2), progress=False)
+    torch.manual_seed(1234)  # a fresh process would have other RNG states: they are restored
+    train(tiny_config(data_dir, tmp_path / "resumed", steps=4), resume="latest", progress=False)
+    straight, resumed = (load_checkpoint(tmp_path / run / "checkpoints" / "step_00000004.pt")
+                         for run in ("straight", "resumed"))
+    for name, value in straight["model"].items():
+        assert torch.equal(resumed["model"][name], value), name
+    a, b = straight["rng"], resumed["rng"]
+    assert sorted(a) == sorted(b)
+    assert torch.equal(a["torch"], b["torch"])
+    assert a["python"] == b["python"]
+    assert {k: v for k, v in a["numpy"].items() if k != "keys"} == \
+        {k: v for k, v in b["numpy"].items() if k != "keys"}
+    assert torch.equal(a["numpy"]["keys"], b["numpy"]["keys"])
+    if "cuda" in a:
+        assert all(torch.equal(x, y) for x, y in zip(a["cuda"], b["cuda"]))

@@ -118,3 +118,34 @@ def test_a_full_disk_names_the_checkpoint(data_dir, tmp_path):
     assert "Traceback" not in err
     assert f"cannot write {run / 'checkpoints' / 'step_00000001.pt'}: the disk is full" in err
     assert list((run / "checkpoints").iterdir()) == []   # no half file, no temporary
+
+
+def test_a_second_run_into_a_held_folder_is_refused_and_a_dead_ones_lock_is_not(data_dir,
+                                                                                tmp_path):
+    run = tmp_path / "run"
+    config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run)
+    first = subprocess.Popen(TRAIN + ["--config", str(config), "--steps", "1000",
+                                      "--ckpt-every", "1000", "--seed", "1"],
+                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        wait_for(lambda: logged_steps(run) >= 1, first)
+        second = subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV,
+                                capture_output=True)
+        err = second.stderr.decode()
+        assert second.returncode == 1, err[-2000:]
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert f"--out-dir {run} is in use by another training run (pid {first.pid} on " in err
+        # The first run's folder is as it would be alone: its seed, its rows only.
+        assert "seed: 1\n" in (run / "config.yaml").read_text()
+        assert not (run / "checkpoints").exists()
+    finally:
+        first.kill()
+        first.communicate(timeout=60)
+    # kill -9 leaves the lock file, but no process holds its lock: the next run goes ahead.
+    assert (run / ".lock").read_text().startswith(f"pid {first.pid} ")
+    rows = logged_steps(run)
+    third = subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV,
+                           capture_output=True)
+    assert third.returncode == 0, third.stderr.decode()[-2000:]
+    assert logged_steps(run) == 2 and rows >= 1
+    assert not (run / ".lock").exists()   # removed by the run that held it last
