@@ -166,27 +166,32 @@ def resaved(path, **changes):
     save_checkpoint({**ckpt, **changes}, path)
 
 
-def test_a_checkpoint_whose_config_does_not_fit_its_weights_is_refused(data_dir, tmp_path,
-                                                                       capsys):
+def with_model(saved, **changes):
+    return {**saved, "model": {**saved["model"], **changes}}
+
+
+def with_optim(saved, **changes):
+    return {**saved, "optim": {**saved["optim"], **changes}}
+
+
+@pytest.mark.parametrize("change, message", [
+    # Weights of feature_base 4 under a config that says 8.
+    (lambda ckpt: {"config": with_model(ckpt["config"], feature_base=8)},
+     "{path}: its weights do not fit the model of its own config (size mismatch"),
+    (lambda ckpt: {"step": -5}, "{path} has step -5: expected an integer >= 0"),
+    # A run saved with a setting the flags would refuse is refused on resume as well.
+    (lambda ckpt: {"config": with_optim(ckpt["config"], warmup_steps=-5)},
+     "optim.warmup_steps must be >= 0"),
+], ids=["config-does-not-fit-weights", "negative-step", "setting-out-of-range"])
+def test_a_checkpoint_that_cannot_be_resumed_is_refused(data_dir, tmp_path, capsys, change,
+                                                        message):
     run = tmp_path / "run"
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run, ckpt_every=1)
     assert run_cli("train", "--config", config, "--steps", 1, "--no-progress") == 0
     path = run / "checkpoints" / "step_00000001.pt"
-    saved = load_checkpoint(path)["config"]
-    resaved(path, config={**saved, "model": {**saved["model"], "feature_base": 8}})
+    resaved(path, **change(load_checkpoint(path)))
     err = one_line_error(capsys, "--config", config, "--steps", 2, "--resume")
-    assert f"checkpoint {path}: its weights do not fit the model of its own config" in err
-    assert "size mismatch" in err
-
-
-def test_a_checkpoint_with_a_negative_step_is_refused_on_resume(data_dir, tmp_path, capsys):
-    run = tmp_path / "run"
-    config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run, ckpt_every=1)
-    assert run_cli("train", "--config", config, "--steps", 1, "--no-progress") == 0
-    path = run / "checkpoints" / "step_00000001.pt"
-    resaved(path, step=-5)
-    err = one_line_error(capsys, "--config", config, "--steps", 2, "--resume")
-    assert f"checkpoint {path} has step -5: expected an integer >= 0" in err
+    assert message.format(path=path) in err
 
 
 def test_numbers_yaml_reads_as_strings_are_trained_with(data_dir, tmp_path):

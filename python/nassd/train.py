@@ -7,9 +7,10 @@ DistributedDataParallel; ``--batch-size`` is per process, so the global batch is
 ``N * batch_size * accumulate``.
 
 A run folder holds ``config.yaml``, ``checkpoints/step_*.pt`` (the last K) and ``best.pt``,
-``train_log.csv`` (+ ``val_log.csv``) and ``tensorboard/``. ``--resume`` restores the model,
-optimizer, scheduler, scaler, RNG states and step; the data order is a function of the seed and
-the step (datasets.py), so the resumed run sees the batches the uninterrupted one would have.
+``train_log.csv`` (+ ``val_log.csv``) and ``tensorboard/``, and ``.lock`` while a run holds it
+(run_folder.py: one run per folder). ``--resume`` restores the model, optimizer, scheduler,
+scaler, RNG states and step; the data order is a function of the seed and the step
+(datasets.py), so the resumed run sees the batches the uninterrupted one would have.
 
 Failures stop the run loudly and lose as little as possible: SIGINT/SIGTERM finish the step
 under way, save a checkpoint and exit (status 128 + signal); any other error saves the last
@@ -178,6 +179,7 @@ def train(config: TrainConfig, resume: Optional[str] = None, progress: bool = Tr
               else contextlib.nullcontext()):
             if resume is not None:
                 config, ckpt, path = resolve_resume(config, resume)
+                config.validate()  # the checkpoint's settings, checked as the flags were
             elif latest_checkpoint(Path(config.out_dir) / "checkpoints") is not None:
                 raise ValueError(f"--out-dir {config.out_dir} already holds the checkpoints of "
                                  "a run: continue it with --resume, or choose another --out-dir")
@@ -188,7 +190,7 @@ def train(config: TrainConfig, resume: Optional[str] = None, progress: bool = Tr
 
 class _Trainer:
     def __init__(self, config: TrainConfig, context: DistContext, ckpt: Optional[dict],
-                 progress: bool, ckpt_path: Optional[Path] = None):
+                 progress: bool, ckpt_path: Optional[Path]):
         self.config, self.context, self.progress = config, context, progress
         self.device = context.device
         self.out_dir = Path(config.out_dir)
@@ -259,7 +261,7 @@ class _Trainer:
                                config.loss.lambda_z, config.loss.lambda_n, config.loss.lambda_c,
                                ops=config.ops)
         if ckpt is not None:
-            self._restore(ckpt, ckpt_path or Path("checkpoint"))
+            self._restore(ckpt, ckpt_path)
 
     def _checkpointing(self) -> Optional[bool]:
         """Unset on a GPU: off when the step fits the card without it (nassd.memory_plan), the
