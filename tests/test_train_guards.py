@@ -174,15 +174,24 @@ def with_optim(saved, **changes):
     return {**saved, "optim": {**saved["optim"], **changes}}
 
 
+def one_parameter_less(optimizer):
+    (group,) = optimizer["param_groups"]
+    return {**optimizer, "param_groups": [{**group, "params": group["params"][:-1]}]}
+
+
 @pytest.mark.parametrize("change, message", [
     # Weights of feature_base 4 under a config that says 8.
     (lambda ckpt: {"config": with_model(ckpt["config"], feature_base=8)},
      "{path}: its weights do not fit the model of its own config (size mismatch"),
+    (lambda ckpt: {"optimizer": one_parameter_less(ckpt["optimizer"])},
+     "{path}: its optimizer state does not fit the model (loaded state dict contains a "
+     "parameter group that doesn't match the size of optimizer's group)"),
     (lambda ckpt: {"step": -5}, "{path} has step -5: expected an integer >= 0"),
     # A run saved with a setting the flags would refuse is refused on resume as well.
     (lambda ckpt: {"config": with_optim(ckpt["config"], warmup_steps=-5)},
      "optim.warmup_steps must be >= 0"),
-], ids=["config-does-not-fit-weights", "negative-step", "setting-out-of-range"])
+], ids=["config-does-not-fit-weights", "optimizer-does-not-fit", "negative-step",
+        "setting-out-of-range"])
 def test_a_checkpoint_that_cannot_be_resumed_is_refused(data_dir, tmp_path, capsys, change,
                                                         message):
     run = tmp_path / "run"
