@@ -68,6 +68,7 @@ def test_a_batch_larger_than_the_data_set_is_refused(data_dir, tmp_path, capsys)
     # The tiny data set's two training scenes of three views: 6 samples.
     assert "--batch-size) 100000 is larger than the 6 training samples" in err
     assert "use at most 6" in err
+    assert not (tmp_path / "run").exists()   # the run folder it made for nothing is removed
 
 
 def test_a_zero_focal_length_names_the_camera_file(data_dir, tmp_path, capsys):
@@ -210,3 +211,29 @@ def test_numbers_yaml_reads_as_strings_are_trained_with(data_dir, tmp_path):
     result = train(config, progress=False)
     state = torch.load(result.checkpoint, weights_only=True)
     assert result.step == 2 and state["optimizer"]["param_groups"][0]["lr"] == 3e-4
+
+
+def test_a_lock_won_on_a_lock_file_removed_meanwhile_is_taken_again(tmp_path, monkeypatch):
+    from nassd import run_folder
+
+    out = tmp_path / "run"
+    out.mkdir()
+    real_open, opened = os.open, []
+
+    def open_then_lose_it(path, flags, *args):
+        fd = real_open(path, flags, *args)
+        opened.append(path)
+        if len(opened) == 1:
+            # The previous holder ends between this run's open and its flock: it removes the
+            # file, and a lock on the removed file would guard nothing.
+            os.unlink(path)
+        return fd
+
+    monkeypatch.setattr(run_folder.os, "open", open_then_lose_it)
+    with run_folder.locked_run_folder(out):
+        assert len(opened) == 2
+        with pytest.raises(run_folder.RunFolderError,
+                           match=rf"is in use by another training run \(pid {os.getpid()} on "):
+            with run_folder.locked_run_folder(out):
+                pass
+    assert list(out.iterdir()) == []

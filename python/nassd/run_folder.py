@@ -45,8 +45,9 @@ def locked_run_folder(out_dir: str | Path) -> Iterator[Path]:
     try:
         yield out
     finally:
-        # Removed while still held, so no other run can hold a lock on the removed file while
-        # a third locks a new one (_acquire checks that its file is still the folder's).
+        # Removed while still held: a run that opened the file before and locks it after
+        # finds it removed (_acquire compares inodes) and takes the folder's new one, so two
+        # runs never hold locks on two different files.
         with contextlib.suppress(OSError):
             os.unlink(out / LOCK_NAME)
         os.close(fd)
