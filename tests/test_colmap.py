@@ -9,8 +9,9 @@ import torch
 
 from colmap_helpers import write_colmap_model
 from data_helpers import mean_abs_error, warp_to_reference
-from nassd.mvs.colmap import (colmap_intrinsics, depth_range, read_colmap_model,
-                              resample_to_intrinsics, undistort_model, world_to_camera)
+from nassd.mvs.colmap import (ColmapViews, colmap_intrinsics, depth_range, load_views,
+                              read_colmap_model, read_image_sizes, resample_to_intrinsics,
+                              scene_depth_range, undistort_model, world_to_camera)
 from nassd.data.demon import read_scene
 from nassd.data.geometry import relative_pose
 from nassd.data.io import write_rgb
@@ -157,6 +158,68 @@ def test_a_distorted_model_is_undistorted_to_pinhole(tmp_path, fresh_seed):
     assert views.K[0][0, 1] == 0 and views.K[0][0, 0] == views.K[0][1, 1]
     np.testing.assert_allclose(views.poses, poses, atol=1e-9)
     assert all(p.is_file() for p in views.image_paths)
+
+
+def test_pycolmap_is_quiet_unless_verbose(tmp_path, fresh_seed, capfd):
+    rng = np.random.default_rng(fresh_seed)
+    K, poses, points, names = random_model(rng, count=2)
+    model = write_colmap_model(tmp_path / "sparse", K, (37, 53), poses, points, names,
+                               camera_model="SIMPLE_RADIAL", extra_params=(0.05,))
+    touch_images(tmp_path / "images", names)
+    level = pycolmap.logging.minloglevel
+    capfd.readouterr()
+    undistort_model(model, tmp_path / "images", tmp_path / "quiet")
+    assert capfd.readouterr().err == ""             # glog writes to the file descriptor
+    undistort_model(model, tmp_path / "images", tmp_path / "loud", verbose=True)
+    assert "Undistorting image [2/2]" in capfd.readouterr().err
+    assert pycolmap.logging.minloglevel == level    # the level is restored
+
+
+def test_unreadable_files_are_named_with_the_sizes_of_the_others(tmp_path):
+    write_rgb(tmp_path / "a.png", np.zeros((37, 53, 3), np.uint8))
+    write_rgb(tmp_path / "b.jpg", np.zeros((20, 30, 3), np.uint8))
+    (tmp_path / "broken.jpg").write_text("a text file, not a photo")
+    write_rgb(tmp_path / "whole.png", np.full((40, 40, 3), 7, np.uint8))
+    (tmp_path / "cut.png").write_bytes((tmp_path / "whole.png").read_bytes()[:-20])
+    (tmp_path / "notes.txt").write_text("not a photo name")
+    sizes, unreadable = read_image_sizes(tmp_path)
+    assert sizes == {"a.png": (37, 53), "b.jpg": (20, 30), "whole.png": (40, 40)}
+    assert sorted(unreadable) == ["broken.jpg", "cut.png"]
+    assert all(unreadable.values())
+
+
+def test_views_of_several_sizes_load_at_one_size_each_K_following(tmp_path, fresh_seed):
+    # One photo and a copy at 2/3 of its size, the camera scaled with it (pixel centres at
+    # integers: c' = (c + 0.5) s - 0.5): at one network size both are the same view.
+    rng = np.random.default_rng(fresh_seed)
+    big = np.kron(rng.integers(0, 256, (12, 18, 3), dtype=np.uint8), np.ones((3, 3, 1), np.uint8))
+    write_rgb(tmp_path / "big.png", big)
+    write_rgb(tmp_path / "small.png", big[1::3, 1::3].repeat(2, 0).repeat(2, 1))
+    K = np.array([[40.0, 0, 26.5], [0, 40, 17.5], [0, 0, 1]])
+    small = K.copy()
+    small[:2] *= 2 / 3
+    small[:2, 2] += 0.5 * 2 / 3 - 0.5
+    pose = np.eye(4)
+    views = ColmapViews(["big.png", "small.png"], tmp_path, np.stack([K, small]),
+                        np.array([[36, 54], [24, 36]]), np.stack([pose, pose]),
+                        np.zeros((0, 3)), [np.zeros(0, np.int64)] * 2)
+    images, K_net = load_views(views, (18, 27))
+    torch.testing.assert_close(K_net[0], K_net[1], rtol=0, atol=1e-5)
+    torch.testing.assert_close(K_net[0, 0, 0], torch.tensor(20.0))
+    assert (images[0] - images[1]).abs().mean() < 0.02
+
+
+def test_one_depth_range_for_every_view(tmp_path, fresh_seed):
+    rng = np.random.default_rng(fresh_seed)
+    K, poses, points, names = random_model(rng)
+    model = write_colmap_model(tmp_path / "sparse", K, (37, 53), poses, points, names)
+    touch_images(tmp_path / "images", names)
+    views = read_colmap_model(model, tmp_path / "images")
+    pooled = np.concatenate([views.point_depths(i) for i in range(len(views))])
+    assert scene_depth_range(views, (0, 100)) == pytest.approx((pooled.min(), pooled.max()))
+    near, far = scene_depth_range(views)
+    per_view = np.array([depth_range(views, i) for i in range(len(views))])
+    assert per_view[:, 0].min() <= near < far <= per_view[:, 1].max()
 
 
 def test_resampling_to_other_intrinsics_is_the_pixel_homography(fresh_seed):

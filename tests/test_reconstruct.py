@@ -1,18 +1,25 @@
 """``nassd reconstruct`` end to end on small rendered sequences, with a tiny untrained model:
 with a COLMAP model of the true poses, and with SfM on photographed synthetic scenes, whose
 poses must match the ground truth."""
+import contextlib
+import io
 import json
+import os
+import tempfile
 
 import numpy as np
+import pycolmap
 import pytest
 import torch
+from PIL import Image
 
 from cli_helpers import TINY_MODEL, run_cli
 from model_helpers import single_thread
 from colmap_helpers import write_colmap_model
 from nassd.training.checkpoint import save_checkpoint
 from nassd.training.config import config_from_dict
-from nassd.mvs.colmap import depth_range, is_pinhole_model, read_colmap_model
+from nassd.mvs import view_outputs
+from nassd.mvs.colmap import depth_range, is_pinhole_model, read_colmap_model, scene_depth_range
 from nassd.data.geometry import backproject
 from nassd.data.io import write_rgb
 from nassd.data.synthetic.cameras import random_intrinsics
@@ -24,6 +31,38 @@ from nassd.data.ply import read_ply
 HEIGHT, WIDTH, VIEWS = 36, 52, 4
 
 _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
+
+
+def record_depth_bars(monkeypatch) -> list:
+    """The (label, low, high) of the colour bar of every depth picture reconstruct saves."""
+    bars, save = [], view_outputs.save_figure
+
+    def recording_save(fig, path, fmt="png"):
+        if path.name == "depth":
+            (bar,) = [ax.images[0].colorbar for ax in fig.axes if ax.get_title() == "depth"]
+            bars.append((bar.ax.get_ylabel(), bar.norm.vmin, bar.norm.vmax))
+        return save(fig, path, fmt)
+
+    monkeypatch.setattr(view_outputs, "save_figure", recording_save)
+    return bars
+
+
+@contextlib.contextmanager
+def captured_output():
+    """What is written to stdout and stderr, pycolmap's C++ log (file descriptor 2) included:
+    a dict filled with ``out`` and ``err`` on exit."""
+    printed = {}
+    with tempfile.TemporaryFile("w+") as fd_err, io.StringIO() as out, io.StringIO() as err:
+        saved = os.dup(2)
+        os.dup2(fd_err.fileno(), 2)
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                yield printed
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            fd_err.seek(0)
+            printed.update(out=out.getvalue(), err=err.getvalue() + fd_err.read())
 
 
 @pytest.fixture(scope="module")
@@ -60,15 +99,20 @@ def posed_photos(tmp_path_factory):
     return root / "images", model
 
 
-def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, tmp_path, capsys):
+def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, tmp_path, capsys,
+                                                     monkeypatch):
     images, model = posed_photos
     out = tmp_path / "out"
-    assert run_cli("reconstruct", images, out, "--colmap", model, "--checkpoint", checkpoint,
-                   "--ops", "reference", "--device", "cpu", "--num-sources", 2,
-                   "--batch-size", 4, "--no-progress") == 0
+    bars = record_depth_bars(monkeypatch)
+    assert run_cli("reconstruct", images, out, "--colmap", model, "--metric",
+                   "--checkpoint", checkpoint, "--ops", "reference", "--device", "cpu",
+                   "--num-sources", 2, "--batch-size", 4, "--no-progress") == 0
     printed = capsys.readouterr().out
     assert f"{VIEWS} of {VIEWS} images registered" in printed and "fused.ply" in printed
     views = read_colmap_model(model, images)
+    # the true poses are metric: every depth picture in metres, on the scene's one scale
+    assert bars == [("depth (m), inverse-depth scale\ncolour map turbo_r",
+                     *scene_depth_range(views))] * VIEWS
     for i, name in enumerate(views.names):
         view_dir = out / "views" / name.removesuffix(".png")
         depth = np.load(view_dir / "depth.npy")
@@ -84,6 +128,7 @@ def test_photos_with_a_colmap_model_to_a_fused_cloud(posed_photos, checkpoint, t
     assert (out / "preview.png").stat().st_size > 1000
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings["seconds"]) == {"sfm", "setup", "depth", "fusion"}
+    assert timings["depth_unit"] == "m"
 
 
 def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, monkeypatch, capsys):
@@ -95,7 +140,7 @@ def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, monkeypa
     lonely.mkdir()
     write_rgb(lonely / "a.png", np.zeros((8, 8, 3), np.uint8))
     assert run_cli("reconstruct", lonely, tmp_path / "b", "--checkpoint", checkpoint) == 1
-    assert "1 image(s); reconstruct needs at least 2" in capsys.readouterr().err
+    assert "1 readable image(s); reconstruct needs at least 2" in capsys.readouterr().err
     partial = tmp_path / "partial"
     partial.mkdir()
     for path in sorted(images.iterdir())[:2]:
@@ -109,21 +154,31 @@ def test_user_errors_say_what_to_do(posed_photos, checkpoint, tmp_path, monkeypa
         write_rgb(blank / f"{i}.png", np.full((48, 64, 3), 120, np.uint8))
     assert run_cli("reconstruct", blank, tmp_path / "d", "--checkpoint", checkpoint) == 1
     assert "SfM registered 0 of 3 images" in capsys.readouterr().err
+    assert run_cli("reconstruct", images, tmp_path / "e", "--metric",
+                   "--checkpoint", checkpoint) == 1
+    assert "--metric declares the --colmap model's poses metric" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
 def sfm_run(checkpoint, tmp_path_factory):
-    """``nassd reconstruct`` with SfM on 8 photographed views at 320x240 (a seed whose views
-    register; SIFT needs the photographic textures): (sequence, output folder, exit status)."""
+    """``nassd reconstruct`` with SfM on 8 photographed views (a seed whose views register;
+    SIFT needs the photographic textures), the even ones at 320x240, the odd ones resized to
+    240x180 (two cameras), beside a text file named ``broken.jpg``: (sequence, output folder,
+    exit status, what it printed, the colour bars of its depth pictures)."""
     root = tmp_path_factory.mktemp("sfm")
     sequence = render_sequence(1, views=8, height=240, width=320)
     (root / "images").mkdir()
     for i, image in enumerate(sequence["images"]):
+        if i % 2:
+            image = np.asarray(Image.fromarray(image).resize((240, 180), Image.LANCZOS))
         write_rgb(root / "images" / f"{i:03d}.png", image)
-    status = run_cli("reconstruct", root / "images", root / "out", "--checkpoint", checkpoint,
-                     "--ops", "reference", "--device", "cpu", "--max-size", 160,
-                     "--num-sources", 3, "--batch-size", 4, "--no-progress")
-    return sequence, root, status
+    (root / "images" / "broken.jpg").write_text("not a photo")
+    with pytest.MonkeyPatch.context() as monkeypatch, captured_output() as printed:
+        bars = record_depth_bars(monkeypatch)
+        status = run_cli("reconstruct", root / "images", root / "out", "--checkpoint",
+                         checkpoint, "--ops", "reference", "--device", "cpu", "--max-size", 160,
+                         "--num-sources", 3, "--batch-size", 4, "--no-progress")
+    return sequence, root, status, printed, bars
 
 
 def similarity_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -144,9 +199,14 @@ def similarity_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
 
 
 def test_sfm_recovers_the_true_poses(sfm_run):
-    sequence, root, status = sfm_run
+    sequence, root, status, _, _ = sfm_run
     assert status == 0
     model, images = root / "out" / "sparse" / "0", root / "images"
+    # one camera per image size, the smaller one's focal length 3/4 of the larger's
+    cameras = pycolmap.Reconstruction(model).cameras
+    focal = {(c.width, c.height): c.params[0] for c in cameras.values()}
+    assert sorted(focal) == [(240, 180), (320, 240)]
+    assert focal[240, 180] / focal[320, 240] == pytest.approx(0.75, rel=0.01)
     if not is_pinhole_model(model):                   # SIMPLE_RADIAL, undistorted by the command
         model, images = root / "out/undistorted/sparse", root / "out/undistorted/images"
     views = read_colmap_model(model, images)
@@ -156,8 +216,27 @@ def test_sfm_recovers_the_true_poses(sfm_run):
     assert rotation.max() < 1.0 and center.max() < 0.01 * scene_size
 
 
+def test_sfm_names_unreadable_files_and_keeps_pycolmap_quiet(sfm_run):
+    _, root, status, printed, _ = sfm_run
+    assert status == 0
+    assert "8 of 8 images registered" in printed["out"]
+    warnings = [line for line in printed["err"].splitlines() if "broken.jpg" in line]
+    assert warnings == [f"warning: {root / 'images' / 'broken.jpg'} is not a readable image "
+                        "(not an image format PIL knows); left out"]
+    assert printed["err"].strip() == warnings[0]        # none of pycolmap's log lines
+
+
+def test_sfm_depth_pictures_in_sfm_units_on_one_scale(sfm_run):
+    _, root, status, _, bars = sfm_run
+    assert status == 0
+    assert len(bars) == 8 and len(set(bars)) == 1
+    label, low, high = bars[0]
+    assert label.startswith("depth (SfM units)") and 0 < low < high
+    assert json.loads((root / "out" / "timings.json").read_text())["depth_unit"] == "SfM units"
+
+
 def test_photos_to_a_fused_cloud_with_sfm(sfm_run):
-    _, root, status = sfm_run
+    _, root, status, _, _ = sfm_run
     assert status == 0
     out = root / "out"
     assert len(list((out / "views").glob("*/depth.npy"))) == 8

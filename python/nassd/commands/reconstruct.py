@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from nassd.commands.options import add_run_options
-from nassd.mvs.reconstruct import check_images, reconstruct
+from nassd.mvs.reconstruct import reconstruct
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.training.config import parse_size
@@ -25,6 +25,9 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                         help="a trained nassd checkpoint (default: the shipped model)")
     parser.add_argument("--colmap", type=Path, metavar="MODEL_DIR",
                         help="use this COLMAP model (text or binary) instead of running SfM")
+    parser.add_argument("--metric", action="store_true",
+                        help="the --colmap model's poses are in metres (depths are then "
+                             "labelled m; otherwise SfM units, SfM's scale being arbitrary)")
     parser.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"),
                         default="auto", help="SfM matching (auto: exhaustive up to 50 images)")
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
@@ -46,12 +49,12 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
     add_run_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="SfM's random seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--verbose", action="store_true", help="show pycolmap's log")
     parser.set_defaults(func=run_reconstruct)
     return parser
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
-    check_images(args.images)
     device = choose_device(args.device)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "reconstruct")
     net, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
@@ -63,5 +66,5 @@ def run_reconstruct(args: argparse.Namespace) -> int:
                 max_reprojection=args.max_reprojection,
                 max_relative_depth=args.max_relative_depth,
                 min_confidence=args.min_confidence, amp=args.amp, seed=args.seed,
-                progress=not args.no_progress)
+                metric=args.metric, verbose=args.verbose, progress=not args.no_progress)
     return 0

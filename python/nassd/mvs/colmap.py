@@ -15,12 +15,16 @@ distortion is undistorted first (:func:`undistort_model`).
 from __future__ import annotations
 
 import math
+import os
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image, UnidentifiedImageError
+from tqdm import tqdm
 
 from nassd.data.geometry import pixel_grid, relative_pose
 from nassd.data.io import PathLike
@@ -174,9 +178,10 @@ def read_colmap_model(model_dir: PathLike, image_dir: PathLike) -> ColmapViews:
                        np.array(sizes, np.int64), np.stack(poses), points, visibility)
 
 
-def undistort_model(model_dir: PathLike, image_dir: PathLike,
-                    out_dir: PathLike) -> tuple[Path, Path]:
-    """Undistort a model's images and cameras to pinhole ones with pycolmap.
+def undistort_model(model_dir: PathLike, image_dir: PathLike, out_dir: PathLike,
+                    verbose: bool = False) -> tuple[Path, Path]:
+    """Undistort a model's images and cameras to pinhole ones with pycolmap (its log shown only
+    when ``verbose``).
 
     Writes ``out_dir/images`` and ``out_dir/sparse``; returns (model folder, image folder).
     """
@@ -184,7 +189,9 @@ def undistort_model(model_dir: PathLike, image_dir: PathLike,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _load_reconstruction(model_dir)                      # a clear error for a bad folder
-    pycolmap.undistort_images(out_dir, Path(model_dir), Path(image_dir), output_type="COLMAP")
+    with _pycolmap_log(pycolmap, verbose):
+        pycolmap.undistort_images(out_dir, Path(model_dir), Path(image_dir),
+                                  output_type="COLMAP")
     return out_dir / "sparse", out_dir / "images"
 
 
@@ -197,22 +204,96 @@ def list_images(image_dir: PathLike) -> list[str]:
                   if p.is_file() and p.suffix in IMAGE_SUFFIXES)
 
 
+def read_image_sizes(image_dir: PathLike) -> tuple[dict[str, tuple[int, int]], dict[str, str]]:
+    """The (height, width) of every readable photo of :func:`list_images`, and for every file
+    that is no readable image, why (a text file named ``.jpg``, a truncated PNG, ...)."""
+    image_dir = Path(image_dir)
+    sizes, unreadable = {}, {}
+    for name in list_images(image_dir):
+        try:
+            with Image.open(image_dir / name) as image:
+                width, height = image.size
+                image.verify()          # reads the file through: a PNG's chunks and their CRCs
+        except UnidentifiedImageError:
+            unreadable[name] = "not an image format PIL knows"
+        except (OSError, SyntaxError, ValueError) as error:
+            unreadable[name] = str(error) or type(error).__name__
+        else:
+            sizes[name] = (height, width)
+    return sizes, unreadable
+
+
+@contextmanager
+def _pycolmap_log(pycolmap, verbose: bool):
+    """pycolmap logs every step through glog (over a hundred lines for four photos): only its
+    errors unless ``verbose``."""
+    level = pycolmap.logging.minloglevel
+    if not verbose:
+        pycolmap.logging.minloglevel = max(level, int(pycolmap.logging.ERROR))
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _database_cameras(pycolmap, database: Path) -> dict[str, int]:
+    """The camera id of every image in the database, by image name."""
+    db = pycolmap.Database.open(database)
+    try:
+        return {image.name: image.camera_id for image in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def _extract_features(pycolmap, database: Path, image_dir: Path,
+                      sizes: dict[str, tuple[int, int]], camera_model: str, options,
+                      chunk: int, bar) -> None:
+    """SIFT features of every image into ``database``, one camera per image size.
+
+    COLMAP's reader gives the images of one call one camera (CameraMode.SINGLE) and skips
+    those of another size (CAMERA_SINGLE_DIM_ERROR), so each size is extracted on its own, in
+    calls of ``chunk`` images (COLMAP extracts the images of a call in parallel, one a thread);
+    the calls after a size's first name the camera that one made.
+    """
+    groups: dict[tuple[int, int], list[str]] = {}
+    for name in sorted(sizes):
+        groups.setdefault(sizes[name], []).append(name)
+    for names in groups.values():
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = camera_model
+        for first in range(0, len(names), chunk):
+            part = names[first:first + chunk]
+            pycolmap.extract_features(database, image_dir, image_names=part,
+                                      camera_mode=pycolmap.CameraMode.SINGLE,
+                                      reader_options=reader, extraction_options=options,
+                                      device=pycolmap.Device.cpu)
+            if reader.existing_camera_id < 0:
+                cameras = _database_cameras(pycolmap, database)
+                reader.existing_camera_id = next((cameras[n] for n in part if n in cameras), -1)
+            bar.update(len(part))
+
+
 def run_sfm(image_dir: PathLike, out_dir: PathLike, camera_model: str = "SIMPLE_RADIAL",
             matcher: str = "auto", max_image_size: int = 1600, seed: int = 0,
-            threads: int = -1) -> Path:
+            threads: int = -1, verbose: bool = False, progress: bool = True) -> Path:
     """Structure from motion on the CPU: SIFT features, matching, incremental mapping.
 
-    All images share one camera (``camera_model``, its parameters estimated). ``matcher`` is
+    The images of one size share one camera (``camera_model``, its parameters estimated);
+    photos of several sizes (several cameras, or resized copies) get one camera per size.
+    Files that are no readable image (:func:`read_image_sizes`) are left out. ``matcher`` is
     ``"exhaustive"``, ``"sequential"`` or ``"auto"`` (exhaustive up to
-    :data:`EXHAUSTIVE_MATCHING_MAX_IMAGES` images). Writes ``out_dir/database.db`` and the
-    models to ``out_dir/sparse/<k>``; returns the folder of the model with the most registered
-    images. Raises ``ValueError`` when fewer than 2 images register.
+    :data:`EXHAUSTIVE_MATCHING_MAX_IMAGES` images). pycolmap's log is shown only when
+    ``verbose``; ``progress`` shows a bar for feature extraction and mapping and a line for
+    matching. Writes ``out_dir/database.db`` and the models to ``out_dir/sparse/<k>``; returns
+    the folder of the model with the most registered images. Raises ``ValueError`` when fewer
+    than 2 images register.
     """
     pycolmap = _require_pycolmap()
     image_dir, out_dir = Path(image_dir), Path(out_dir)
-    names = list_images(image_dir)
+    sizes, _ = read_image_sizes(image_dir)
+    names = sorted(sizes)
     if len(names) < 2:
-        raise ValueError(f"{image_dir}: {len(names)} image(s); SfM needs at least 2 "
+        raise ValueError(f"{image_dir}: {len(names)} readable image(s); SfM needs at least 2 "
                          "overlapping photos (JPEG or PNG)")
     if matcher not in ("auto", "exhaustive", "sequential"):
         raise ValueError(f"matcher must be auto, exhaustive or sequential, got {matcher!r}")
@@ -222,25 +303,34 @@ def run_sfm(image_dir: PathLike, out_dir: PathLike, camera_model: str = "SIMPLE_
     database = out_dir / "database.db"
     database.unlink(missing_ok=True)                     # a stale database would mix runs
     pycolmap.set_random_seed(seed)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = max_image_size
     extraction.num_threads = threads
-    pycolmap.extract_features(database, image_dir, image_names=names,
-                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = threads
-    match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
-    match(database, matching_options=matching, device=pycolmap.Device.cpu)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = threads
-    options.random_seed = seed
-    options.min_model_size = 2
-    sparse = out_dir / "sparse"
-    sparse.mkdir(exist_ok=True)
-    models = pycolmap.incremental_mapping(database, image_dir, sparse, options)
+    chunk = threads if threads > 0 else os.cpu_count() or 1
+    with _pycolmap_log(pycolmap, verbose):
+        with tqdm(total=len(names), desc="sfm features", unit="image",
+                  disable=not progress) as bar:
+            _extract_features(pycolmap, database, image_dir, sizes, camera_model, extraction,
+                              chunk, bar)
+        if progress:
+            print(f"sfm matching: {len(names)} images, {matcher}", flush=True)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = threads
+        match = pycolmap.match_exhaustive if matcher == "exhaustive" else pycolmap.match_sequential
+        match(database, matching_options=matching, device=pycolmap.Device.cpu)
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = threads
+        options.random_seed = seed
+        options.min_model_size = 2
+        sparse = out_dir / "sparse"
+        sparse.mkdir(exist_ok=True)
+        # The bar counts the images of the model being built: a new model starts from a pair.
+        with tqdm(total=len(names), desc="sfm mapping", unit="image",
+                  disable=not progress) as bar:
+            models = pycolmap.incremental_mapping(
+                database, image_dir, sparse, options,
+                initial_image_pair_callback=lambda: (bar.reset(), bar.update(2)),
+                next_image_callback=lambda: bar.update(1))
     registered = {k: m.num_reg_images() for k, m in models.items()}
     if not registered or max(registered.values()) < 2:
         raise ValueError(f"SfM registered {max(registered.values(), default=0)} of "
@@ -259,6 +349,17 @@ def depth_range(views: ColmapViews, index: int, percentiles=(1.0, 99.0)) -> tupl
                          "its depth range is unknown")
     near, far = np.percentile(depths, percentiles)
     return float(near), float(far)
+
+
+def scene_depth_range(views: ColmapViews, percentiles=(1.0, 99.0)) -> tuple[float, float]:
+    """Robust (near, far) depth over every view: the percentiles of the depths of all views'
+    sparse points in front of them, pooled (one colour scale for every view's depth map)."""
+    depths = np.concatenate([views.point_depths(i) for i in range(len(views))])
+    depths = depths[depths > 0]
+    if len(depths) == 0:
+        raise ValueError("no sparse point in front of any camera; the depth range is unknown")
+    near, far = np.percentile(depths, percentiles)
+    return float(near), float(max(far, near * 1.001))
 
 
 def resample_to_intrinsics(image: torch.Tensor, K_from: torch.Tensor, K_to: torch.Tensor,

@@ -3,7 +3,8 @@
 Stages (each timed, the times printed and written to ``timings.json``):
 
 1. ``sfm``: cameras and poses — an existing COLMAP model (``--colmap``) or pycolmap SfM on the
-   CPU into ``OUT_DIR/sparse/``; distorted cameras are undistorted into ``OUT_DIR/undistorted/``.
+   CPU into ``OUT_DIR/sparse/`` (one camera per image size; files that are no readable image
+   are named and left out); distorted cameras are undistorted into ``OUT_DIR/undistorted/``.
 2. ``setup``: per view, source views by MVSNet's co-visibility score, the plane range from the
    view's sparse points, images resized for the network (mvs/colmap.py).
 3. ``depth``: depth, normals and confidence of every view from the checkpoint, batched.
@@ -12,7 +13,8 @@ Stages (each timed, the times printed and written to ``timings.json``):
 Outputs::
 
     OUT_DIR/views/<image>/    depth.npy/png, normal.npy/png, confidence.npy/png, points.ply
-                              (as nassd infer; depths in the SfM model's units)
+                              (as nassd infer; depths in the SfM model's units, metres only for
+                              a model declared metric; every depth picture on one colour scale)
     OUT_DIR/fused.ply         the fused cloud in the model's world frame, colours and normals
     OUT_DIR/preview.png       a picture of the cloud and the cameras
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Optional
@@ -61,12 +64,16 @@ def _scaled(output, scale: float):
 
 
 def check_images(images: Path) -> list[str]:
-    """The photos of ``images``; at least two, else a clear error."""
-    names = colmap.list_images(images)
-    if len(names) < 2:
-        raise ValueError(f"{images}: {len(names)} image(s); reconstruct needs at least 2 "
-                         "overlapping photos (JPEG or PNG), 10 or more for a complete cloud")
-    return names
+    """The readable photos of ``images``, each unreadable file named in a warning line; at least
+    two, else a clear error."""
+    sizes, unreadable = colmap.read_image_sizes(images)
+    for name, why in unreadable.items():
+        print(f"warning: {images / name} is not a readable image ({why}); left out",
+              file=sys.stderr)
+    if len(sizes) < 2:
+        raise ValueError(f"{images}: {len(sizes)} readable image(s); reconstruct needs at least "
+                         "2 overlapping photos (JPEG or PNG), 10 or more for a complete cloud")
+    return sorted(sizes)
 
 
 def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, *,
@@ -75,16 +82,24 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
                 size: Optional[tuple[int, int]] = None, max_size: int = 640,
                 batch_size: int = 1, min_views: int = 2, max_reprojection: float = 1.0,
                 max_relative_depth: float = 0.01, min_confidence: float = 0.0,
-                amp: str = "none", seed: int = 0, progress: bool = True) -> dict:
+                amp: str = "none", seed: int = 0, metric: bool = False, verbose: bool = False,
+                progress: bool = True) -> dict:
     """Photos in ``images`` -> the outputs listed in the module docstring, under ``out_dir``.
 
     ``net`` is a model on ``device`` and ``config`` its :class:`~nassd.training.TrainConfig`
-    (its plane range); ``colmap_model`` an existing COLMAP model folder instead of running SfM.
-    Returns what ``timings.json`` holds: image counts, network size, seconds per stage.
+    (its plane range); ``colmap_model`` an existing COLMAP model folder instead of running SfM,
+    ``metric`` that model's poses are in metres (SfM's scale is arbitrary: its units are
+    "SfM units"). ``verbose`` shows pycolmap's log. Views of several sizes are resized to the
+    network size of the largest, each ``K`` following. Returns what ``timings.json`` holds:
+    image counts, network size, depth unit, seconds per stage.
     """
-    names = check_images(images)
     if num_sources < 1 or batch_size < 1 or min_views < 1:
         raise ValueError("--num-sources, --batch-size and --min-views must be >= 1")
+    if metric and colmap_model is None:
+        raise ValueError("--metric declares the --colmap model's poses metric; SfM's poses "
+                         "have an arbitrary scale (pass --colmap MODEL_DIR or drop --metric)")
+    unit = "m" if metric else "SfM units"
+    names = check_images(images)
     timings, start = {}, time.perf_counter()
 
     def lap(stage: str) -> None:
@@ -93,11 +108,12 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
         print(f"{stage}: {timings[stage]:.1f} s")
         start = time.perf_counter()
 
-    model_dir = colmap_model or colmap.run_sfm(images, out_dir, camera_model, matcher, seed=seed)
+    model_dir = colmap_model or colmap.run_sfm(images, out_dir, camera_model, matcher, seed=seed,
+                                               verbose=verbose, progress=progress)
     image_dir = images
     if not colmap.is_pinhole_model(model_dir):
         model_dir, image_dir = colmap.undistort_model(model_dir, image_dir,
-                                                      out_dir / "undistorted")
+                                                      out_dir / "undistorted", verbose)
     views = colmap.read_colmap_model(model_dir, image_dir)
     print(f"{len(views)} of {len(names)} images registered, {len(views.points)} sparse points")
     lap("sfm")
@@ -106,8 +122,9 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
     scores = covisibility_scores(torch.from_numpy(views.points), torch.from_numpy(views.poses),
                                  [torch.from_numpy(v) for v in views.visibility])
     sources = select_covisible_views(scores, num_sources).tolist()
-    height, width = views.sizes[0]
+    height, width = max(views.sizes.tolist(), key=lambda hw: hw[0] * hw[1])
     size = size or colmap.fit_size(int(height), int(width), max_size)
+    vrange = colmap.scene_depth_range(views)            # one colour scale for every view
     pixels, K = colmap.load_views(views, size)
     prepared = [colmap.view_sample(views, pixels, K, i, sources[i], config.model.mindepth)
                 for i in range(len(views))]
@@ -121,7 +138,8 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
         sample, scale = prepared[i]
         output = _scaled(output, scale)
         write_outputs(out_dir / "views" / Path(views.names[i]).with_suffix(""), sample, output,
-                      config.model.num_planes * config.model.mindepth / scale)
+                      config.model.num_planes * config.model.mindepth / scale, vrange=vrange,
+                      unit=unit)
         depths[i] = output.final_depth[0, 0]
         if normals is not None:
             normals[i] = output.final_normal[0]
@@ -135,10 +153,11 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
                             normals, confidence, min_views, max_reprojection,
                             max_relative_depth, min_confidence)
     write_ply(out_dir / "fused.ply", cloud.points, cloud.colors, cloud.normals)
-    render_cloud_preview(out_dir / "preview.png", cloud.points, cloud.colors, views.poses)
+    render_cloud_preview(out_dir / "preview.png", cloud.points, cloud.colors, views.poses,
+                         unit=unit)
     lap("fusion")
     summary = {"images": len(names), "registered": len(views), "size": list(size),
-               "seconds": timings}
+               "depth_unit": unit, "seconds": timings}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2))
     print(f"wrote {out_dir / 'fused.ply'} ({len(cloud.points):,} points, agreeing with "
           f">= {min_views} of {num_sources} sources) and {out_dir / 'preview.png'}")

@@ -25,13 +25,19 @@ from nassd.pictures.figures import (depth_panel, depth_range, map_figure, normal
 
 
 def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
-                  min_confidence: float = 0.0, fmt: str = "png") -> dict[str, Path]:
-    """Write the files listed in the module docstring; returns them by name."""
+                  min_confidence: float = 0.0, fmt: str = "png", vrange=None,
+                  unit: str = "m") -> dict[str, Path]:
+    """Write the files listed in the module docstring; returns them by name.
+
+    The depth picture spans ``vrange`` (default: this view's depths), its colour bar in
+    ``unit`` (the poses' unit: "m", or "SfM units" for a model of arbitrary scale).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     depth = output.final_depth[0, 0].float().cpu().numpy()
     confidence = output.probability[0].float().amax(0).cpu().numpy()
     arrays = {"depth": depth, "confidence": confidence}
-    figures = {"depth": map_figure(depth_panel, depth, depth_range(depth), title="depth"),
+    figures = {"depth": map_figure(depth_panel, depth, vrange or depth_range(depth),
+                                   title="depth", unit=unit),
                "confidence": map_figure(probability_panel, confidence, "confidence",
                                         "largest plane probability")}
     if output.final_normal is not None:

@@ -25,9 +25,10 @@ def _mean_camera(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def render_cloud_preview(path: str | Path, points: np.ndarray, colors: np.ndarray,
                          poses: np.ndarray, max_points: int = 200_000,
-                         title: str = "fused point cloud") -> Path:
+                         title: str = "fused point cloud", unit: str = "m") -> Path:
     """Write a PNG of (N, 3) world points with (N, 3) uint8 colours and (V, 4, 4) world-to-camera
-    poses; at most ``max_points`` points are drawn (a regular subsample)."""
+    poses, the top view's axes in ``unit``; at most ``max_points`` points are drawn (a regular
+    subsample)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -61,7 +62,7 @@ def render_cloud_preview(path: str | Path, points: np.ndarray, colors: np.ndarra
     front.set_title(f"{title}: {total:,} points", fontsize=10)
     top.set_title("top view (x, z of the mean camera)", fontsize=10)
     front.set_xticks([]), front.set_yticks([])
-    top.set_xlabel("x"), top.set_ylabel("z (forward)")
+    top.set_xlabel(f"x ({unit})"), top.set_ylabel(f"z, forward ({unit})")
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path)

@@ -105,12 +105,14 @@ def depth_range(depth, mask=None) -> tuple[float, float]:
     return low, max(high, low * 1.001)
 
 
-def depth_panel(ax, depth, vrange: tuple[float, float], mask=None, title: str = "depth"):
-    """Depth in metres over ``vrange``; pixels outside it take the end colours."""
+def depth_panel(ax, depth, vrange: tuple[float, float], mask=None, title: str = "depth",
+                unit: str = "m"):
+    """Depth in ``unit`` (metres, or "SfM units" of a model of arbitrary scale) over ``vrange``;
+    pixels outside it take the end colours."""
     values = _masked(depth, mask)
     values = np.ma.masked_where((values <= 0).filled(True), values)
     image = _image(ax, values, DEPTH_CMAP, inverse_depth_norm(*vrange), title,
-                   "depth (m), inverse-depth scale", extend="both")
+                   f"depth ({unit}), inverse-depth scale", extend="both")
     image.colorbar.set_ticks(inverse_depth_ticks(*vrange))
     image.colorbar.ax.yaxis.set_major_formatter("{x:.3g}")
     return image
