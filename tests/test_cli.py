@@ -104,13 +104,23 @@ def test_infer_missing_pose_file(trained, tmp_path, capsys):
     assert "nope.txt" in capsys.readouterr().err
 
 
-def test_viz_draws_the_diagnostics(trained, tmp_path):
+def test_viz_draws_the_diagnostics(trained, tmp_path, monkeypatch):
+    import nassd.pictures.inside as inside
+
     data_dir, checkpoint = trained
+    titles, save = {}, inside.save_figure
+    monkeypatch.setattr(inside, "save_figure", lambda fig, path, fmt: (
+        titles.setdefault(path.name, fig.get_suptitle()), save(fig, path, fmt))[1])
     assert run_cli("viz", "--checkpoint", checkpoint, "--data", f"synthetic={data_dir}",
                    "--pixel", "10,10", "--ops", "reference", "--out-dir", tmp_path) == 0
     for name in ("overview.png", "probability_offsets.png", "probability_row.png",
                  "distributions.png", "nnet_slices.png"):
         assert (tmp_path / name).stat().st_size > 0, name
+    # every figure says which model and which sample it shows
+    scene = (data_dir / "test.txt").read_text().split()[0]
+    assert titles == dict.fromkeys(
+        ("overview", "probability_offsets", "probability_row", "distributions", "nnet_slices"),
+        f"model step_00000002.pt (step 2) | sample {scene}, frame 0000")
 
 
 def test_demo_with_a_tiny_budget(tmp_path, capsys):

@@ -9,12 +9,14 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
+from nassd.data.synthetic import write_synthetic_dataset
 from nassd.pictures.figures import (DEPTH_CMAP, DPI, ERROR_CMAP, MASKED, PROBABILITY_CMAP,
-                                    depth_panel, error_panel, map_figure, normal_colors,
-                                    normal_legend, normal_panel, prediction_figure,
+                                    depth_panel, error_panel, figure_caption, map_figure,
+                                    normal_colors, normal_legend, normal_panel, prediction_figure,
                                     probability_panel, save_figure, summary_figure)
-from nassd.pictures.inside import (distributions_figure, nnet_slices_figure, offsets_figure,
-                                   probability_row_figure)
+from nassd.pictures.inside import (SLICE_COLUMNS, distributions_figure, nnet_slices_figure,
+                                   offsets_figure, probability_row_figure)
 
 MINDEPTH, PLANES = 0.5, 16
 
@@ -196,3 +198,89 @@ def test_vector_formats_for_papers(fmt, magic, tmp_path):
 def test_unknown_format_is_refused(tmp_path):
     with pytest.raises(ValueError, match="figure format 'jpg'"):
         save_figure(map_figure(probability_panel, np.zeros((4, 4)), "p"), tmp_path / "p", "jpg")
+
+
+def tick_labels(fig) -> list[list]:
+    """The drawn tick labels of every axis of ``fig`` (secondary axes included), one list an
+    axis."""
+    fig.canvas.draw()
+    axes = [a for ax in fig.axes for a in (ax, *ax.child_axes)]
+    return [[t for t in labels if t.get_text() and t.get_visible()]
+            for ax in axes for labels in (ax.get_xticklabels(), ax.get_yticklabels())]
+
+
+@pytest.mark.parametrize("planes", [16, 32, 64])
+def test_plane_depth_tick_labels_never_overlap(planes, fresh_seed):
+    # Plane 0 (inf) and plane 1 lie 1/D of the axis apart: labelled both, they collided.
+    g = torch.Generator().manual_seed(fresh_seed)
+    p = torch.softmax(3 * torch.randn(planes, 6, 40, generator=g), 0)
+    figures = [distributions_figure([p[:, 0, 0], p[:, 3, 5]], [(0, 0), (5, 3)], [2.0, None],
+                                    [2.2, 1.0], MINDEPTH),
+               probability_row_figure(p[:, 3], 3, torch.full((40,), torch.nan),
+                                      torch.ones(40), MINDEPTH)]
+    for fig, depth_axes in zip(figures, (2, 1)):       # two pixels' x axes; the row's right axis
+        axes = tick_labels(fig)
+        assert sum(labels[0].get_text() == "inf" for labels in axes if labels) == depth_axes
+        for labels in axes:
+            boxes = [t.get_window_extent() for t in labels]
+            for i, box in enumerate(boxes):
+                for other in boxes[i + 1:]:
+                    assert not box.overlaps(other), [t.get_text() for t in labels]
+
+
+@pytest.mark.parametrize("slices", [2, 5, 8])
+def test_nnet_slices_wrap_into_rows(slices, fresh_seed):
+    g = torch.Generator().manual_seed(fresh_seed)
+    directions = F.normalize(torch.randn(slices, 3, 6, 8, generator=g), dim=1)
+    shares = torch.softmax(torch.randn(slices, 6, 8, generator=g), 0)
+    fig = nnet_slices_figure(directions, shares, 8 * slices, MINDEPTH)
+    fig.canvas.draw()
+    panels = [ax for ax in fig.axes if ax.images and ax.get_title()]
+    assert len(panels) == 2 * slices
+    columns = {round(ax.get_position().x0, 3) for ax in panels}
+    rows = {round(ax.get_position().y0, 3) for ax in panels}
+    assert len(columns) == min(slices, SLICE_COLUMNS)
+    assert len(rows) == 2 * -(-slices // SLICE_COLUMNS)
+    assert fig.get_size_inches()[0] * DPI <= 1600
+    titles = [ax.get_title() for ax in panels]
+    assert titles.count(f"slice {slices - 1}: share") == 1
+
+
+def test_figures_name_their_model_and_sample(tmp_path):
+    caption = figure_caption(tmp_path / "run" / "best.pt", 2000, "scene_00003, frame 0001")
+    assert caption == "model best.pt (step 2000) | sample scene_00003, frame 0001"
+    assert figure_caption() is None and figure_caption(sample="a") == "sample a"
+    sample, output = prediction(0, 8, 12)
+    assert prediction_figure(sample, output, caption=caption).get_suptitle() == caption
+    assert prediction_figure(sample, output).get_suptitle() == ""
+    assert summary_figure(sample, output, output, {"trained": {"abs_rel": 0.2}},
+                          caption).get_suptitle() == caption
+    write_synthetic_dataset(tmp_path / "data", num_scenes=2, views_per_scene=2, height=8,
+                            width=12, seed=0, test_fraction=0.5)
+    dataset = ResizedDataset(build_dataset("synthetic", tmp_path / "data", "test", 1), (8, 12))
+    scene = (tmp_path / "data" / "test.txt").read_text().split()[0]
+    assert [describe_sample(dataset, i) for i in range(len(dataset))] == [
+        f"{scene}, frame 0000", f"{scene}, frame 0001"]
+    assert describe_sample(torch.utils.data.TensorDataset(torch.zeros(2)), 0) is None
+
+
+def test_missing_ground_truth_normals_are_said_not_left_blank():
+    sample, output = prediction(0, 8, 12)
+    for normal in (None, torch.zeros(3, 8, 12)):      # no normals, or a "no normal" map
+        shown = {**sample, "normal": normal} if normal is not None else {
+            k: v for k, v in sample.items() if k != "normal"}
+        for fig, text in ((prediction_figure(shown, output), "no GT normals"),
+                          (summary_figure(shown, output, output, {"trained": {"rmse": 1.0}}),
+                           "no ground-truth normals")):
+            said = [t.get_text() for ax in fig.axes for t in ax.texts]
+            assert any(t.startswith(text) for t in said), said
+            assert not any(ax.get_title() in ("GT normals", "ground-truth normals")
+                           for ax in fig.axes)
+
+
+def test_depth_colour_bar_names_its_unit():
+    depth = np.linspace(1.0, 3.0, 12).reshape(3, 4)
+    for unit in ("m", "SfM units"):
+        fig = map_figure(depth_panel, depth, (1.0, 3.0), title="d", unit=unit)
+        label = colour_bar(fig, "d").ax.get_ylabel()
+        assert label.startswith(f"depth ({unit}), inverse-depth scale")

@@ -11,7 +11,7 @@ from pathlib import Path
 from nassd.commands.options import add_run_options
 from nassd.evaluation.evaluator import (depth_protocol, evaluate_model, flatten, format_report,
                                         picture_writer, write_report)
-from nassd.pictures.figures import add_format_option
+from nassd.pictures.figures import add_format_option, figure_caption
 from nassd.training.config import parse_size
 
 
@@ -64,7 +64,8 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-    from nassd.data.datasets import STEREO_DATASETS, ResizedDataset, build_dataset
+    from nassd.data.datasets import (STEREO_DATASETS, ResizedDataset, build_dataset,
+                                     describe_sample)
     from nassd.runtime.distributed import choose_device
 
     if args.batch_size > 1 and args.size is None:
@@ -90,8 +91,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                 args.amp, args.max_samples, not args.no_progress, desc=label,
                                 batch_size=args.batch_size,
-                                on_prediction=picture_writer(args.out_dir / "pictures", label,
-                                                             args.pictures, args.figure_format))
+                                on_prediction=picture_writer(
+                                    args.out_dir / "pictures", label, args.pictures,
+                                    args.figure_format, lambda i, d=dataset: figure_caption(
+                                        checkpoint, ckpt["step"], describe_sample(d, i))))
         if not report.summary.get("all", {}).get("images"):
             raise ValueError(f"--data {name}={path}: no image has ground truth to score "
                              f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from nassd.commands.evaluate import parse_data_option
 from nassd.commands.options import add_run_options
-from nassd.data.datasets import ResizedDataset, build_dataset
-from nassd.pictures.figures import add_format_option
+from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
+from nassd.pictures.figures import add_format_option, figure_caption
 from nassd.pictures.inside import draw_all
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
@@ -47,15 +47,17 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
 
 def run_viz(args: argparse.Namespace) -> int:
     device = choose_device(args.device)
-    model, config = model_from_checkpoint(load_checkpoint(args.checkpoint), ops=args.ops,
-                                          path=args.checkpoint)
+    checkpoint = load_checkpoint(args.checkpoint)
+    model, config = model_from_checkpoint(checkpoint, ops=args.ops, path=args.checkpoint)
     model.to(device)
     name, path = (parse_data_option(args.data) if args.data
                   else (config.data.dataset, config.data.path))
     dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources), args.size)
     if not 0 <= args.index < len(dataset):
         raise ValueError(f"--index {args.index}: the data set has samples 0..{len(dataset) - 1}")
+    caption = figure_caption(args.checkpoint, checkpoint["step"],
+                             describe_sample(dataset, args.index))
     written = draw_all(model, dataset[args.index], args.out_dir, device, args.ops, args.pixel,
-                       args.figure_format)
+                       args.figure_format, caption)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0

@@ -109,6 +109,17 @@ class ResizedDataset(torch.utils.data.Dataset):
         return pad_sample(sample, padded_size(*sample["ref_image"].shape[-2:]))
 
 
+def describe_sample(dataset, index: int) -> Optional[str]:
+    """"SCENE, frame F" of sample ``index`` of a DeMoN-layout data set (synthetic or DeMoN,
+    also inside :class:`ResizedDataset`), for a figure's title; None for other data sets."""
+    while isinstance(dataset, ResizedDataset):
+        dataset = dataset.base
+    if not isinstance(dataset, DemonDataset):
+        return None
+    scene, ref, _ = dataset.samples[index]
+    return f"{scene.path.name}, frame {scene.frames[ref]}"
+
+
 class AugmentedDataset(torch.utils.data.Dataset):
     """Training samples keyed by ``(epoch, index)``, augmented with a generator seeded by
     ``(seed, epoch, index)``; every sample gets its ``index`` and ``epoch`` as tensors.

@@ -134,12 +134,14 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
     return report
 
 
-def picture_writer(out_dir: Path, name: str, limit: int, fmt: str = "png"):
-    """An ``on_prediction`` callback writing the first ``limit`` images' prediction figures."""
+def picture_writer(out_dir: Path, name: str, limit: int, fmt: str = "png", caption=None):
+    """An ``on_prediction`` callback writing the first ``limit`` images' prediction figures,
+    image ``i``'s titled ``caption(i)`` when given (its model and sample: figure_caption)."""
 
     def draw(i: int, sample: dict, output) -> None:
         if i < limit:
-            save_figure(prediction_figure(sample, output), out_dir / f"{name}_{i:03d}", fmt)
+            save_figure(prediction_figure(sample, output, caption=caption and caption(i)),
+                        out_dir / f"{name}_{i:03d}", fmt)
 
     return draw
 

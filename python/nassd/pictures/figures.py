@@ -4,14 +4,16 @@ Figures are :class:`matplotlib.figure.Figure` objects (no pyplot: no display, no
 no global state); PNG is rendered by Agg. Every map panel is the same size in inches whatever the
 model's input size, its pixels upscaled nearest-neighbour, and carries a colour bar with its
 unit and colour-map name; normal maps carry a legend sphere instead. Pixels without a value
-(non-finite, or outside a mask) are drawn in ``MASKED`` grey, which is on none of the maps.
+(non-finite, or outside a mask) are drawn in ``MASKED`` grey, which is on none of the maps. A
+figure's title says which model and sample it shows where the caller knows
+(:func:`figure_caption`).
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import matplotlib
 import numpy as np
@@ -118,9 +120,49 @@ def depth_panel(ax, depth, vrange: tuple[float, float], mask=None, title: str = 
     return image
 
 
-def inverse_depth_ticks(low: float, high: float, count: int = 5) -> np.ndarray:
-    """Depths from ``low`` to ``high`` evenly spaced in inverse depth, as the colours are."""
-    return 1.0 / np.linspace(1.0 / high, 1.0 / low, count)
+def inverse_depth_ticks(low: float, high: float = np.inf, count: int = 5) -> np.ndarray:
+    """``count`` depths from ``high`` down to ``low``, evenly spaced in inverse depth (as the
+    colours and the planes are), so that on an inverse-depth axis no two ticks crowd each
+    other; ``high`` may be ``inf`` (plane 0), then the first tick is ``inf``."""
+    with np.errstate(divide="ignore"):
+        return 1.0 / np.linspace(1.0 / high, 1.0 / low, count)
+
+
+def depth_tick_label(depth: float) -> str:
+    return "inf" if np.isinf(depth) else f"{depth:.3g}"
+
+
+def figure_caption(checkpoint=None, step: Optional[int] = None,
+                   sample: Optional[str] = None) -> Optional[str]:
+    """A figure's title saying what it shows, e.g. "model best.pt (step 2000) | sample
+    scene_00003, frame 0001" (the checkpoint's file name); None when nothing is known."""
+    parts = []
+    if checkpoint is not None:
+        parts.append(f"model {Path(checkpoint).name}"
+                     + ("" if step is None else f" (step {int(step)})"))
+    if sample:
+        parts.append(f"sample {sample}")
+    return " | ".join(parts) or None
+
+
+def add_caption(fig: Figure, caption: Optional[str]) -> Figure:
+    """``caption`` as the figure's title (nothing without one)."""
+    if caption:
+        fig.suptitle(caption, fontsize=11)
+    return fig
+
+
+def missing_panel(ax, text: str) -> None:
+    """A panel that says what is missing where a map would be (e.g. ground-truth normals of a
+    data set without them)."""
+    ax.set_axis_off()
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=10,
+            color="0.35", wrap=True)
+
+
+def has_normals(normal) -> bool:
+    """Whether a normal map holds any normal (a sample without one may carry zeros)."""
+    return normal is not None and bool((to_numpy(normal) != 0).any())
 
 
 def error_panel(ax, error, vmax: float, relative: bool, mask=None, title: str = "error"):
@@ -179,7 +221,7 @@ def prediction_panels(axes: Sequence, sample: dict, output, vrange=None,
                       relative_vmax: float = 0.3) -> None:
     """Reference, GT depth, predicted depth, relative error, predicted and GT normals.
 
-    ``axes`` has 6 entries (the last two are left empty without normals); the depth maps share
+    ``axes`` has 6 entries (a missing normal map's panel says so); the depth maps share
     ``vrange`` (default: the GT's range).
     """
     gt = to_numpy(sample["depth"]).squeeze()
@@ -191,20 +233,22 @@ def prediction_panels(axes: Sequence, sample: dict, output, vrange=None,
     depth_panel(axes[2], depth, vrange, title="predicted depth")
     error = np.abs(depth - gt) / np.where(valid, gt, 1.0)
     error_panel(axes[3], error, relative_vmax, relative=True, mask=valid, title="depth error")
-    normals = [(output.final_normal, "predicted normals"), (sample.get("normal"), "GT normals")]
-    for ax, (normal, title) in zip(axes[4:], normals):
-        if normal is None:
-            ax.set_axis_off()
-        else:
+    normals = [(output.final_normal, "predicted normals", "the model has no NNet"),
+               (sample.get("normal"), "GT normals", "none in the data set for this image")]
+    for ax, (normal, title, why) in zip(axes[4:], normals):
+        if has_normals(normal):
             normal_panel(ax, normal[0] if normal.dim() == 4 else normal, title=title)
+        else:
+            missing_panel(ax, f"no {title}\n({why})")
 
 
-def prediction_figure(sample: dict, output, vrange=None) -> Figure:
-    """One image's inputs, prediction and errors (see :func:`prediction_panels`)."""
+def prediction_figure(sample: dict, output, vrange=None, caption: Optional[str] = None) -> Figure:
+    """One image's inputs, prediction and errors (see :func:`prediction_panels`), titled
+    ``caption`` (:func:`figure_caption`)."""
     height, width = sample["depth"].shape[-2:]
     fig, axes = panel_grid(2, 3, height / width)
     prediction_panels(axes.flat, sample, output, vrange)
-    return fig
+    return add_caption(fig, caption)
 
 
 # Row labels of the metrics table (evaluation/metrics.py's keys and units).
@@ -213,8 +257,10 @@ METRIC_LABELS = {"abs_rel": "Abs Rel", "abs_diff": "Abs diff (m)", "rmse": "RMSE
                  "normal_pct_30": "normals within 30° (%)"}
 
 
-def summary_figure(sample: dict, before, after, metrics: dict[str, dict]) -> Figure:
-    """Input, GT, the untrained (``before``) and trained (``after``) predictions, and a table.
+def summary_figure(sample: dict, before, after, metrics: dict[str, dict],
+                   caption: Optional[str] = None) -> Figure:
+    """Input, GT, the untrained (``before``) and trained (``after``) predictions, and a table,
+    titled ``caption`` (:func:`figure_caption`).
 
     The depth maps share the GT's range; ``metrics`` is ``{column title: {key: value}}`` with
     keys of :data:`METRIC_LABELS`.
@@ -234,10 +280,10 @@ def summary_figure(sample: dict, before, after, metrics: dict[str, dict]) -> Fig
         normals.append((None if output.final_normal is None else output.final_normal[0],
                         f"{state} normals"))
     for ax, (normal, title) in zip(axes[1, 1:], normals):
-        if normal is None:
-            ax.set_axis_off()
-        else:
+        if has_normals(normal):
             normal_panel(ax, normal, title=title, legend=False)
+        else:
+            missing_panel(ax, f"no {title}")
     table = fig.axes[-1].table(
         cellText=[[f"{values[k]:.3f}" if k in values else "-" for values in metrics.values()]
                   for k in keys],
@@ -246,7 +292,7 @@ def summary_figure(sample: dict, before, after, metrics: dict[str, dict]) -> Fig
     table.auto_set_font_size(False)
     table.set_fontsize(10)
     table.scale(0.8, 1.4)
-    return fig
+    return add_caption(fig, caption)
 
 
 def map_figure(draw, values, *args, **kwargs) -> Figure:

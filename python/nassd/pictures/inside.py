@@ -11,7 +11,11 @@
   planes' depths (plane index on the top axis), the ground truth and the prediction marked.
 - ``nnet_slices.png``: NNet's output on each of its D/8 depth slices before the slices are
   summed and normalised into the normal map — each slice's direction (as a normal map) and
-  magnitude (its share of the sum), showing which depth range decides the normal where."""
+  magnitude (its share of the sum), showing which depth range decides the normal where; at
+  most :data:`SLICE_COLUMNS` slices a row.
+
+Every figure is titled with the model and the sample where the caller names them
+(``caption``, :func:`~nassd.pictures.figures.figure_caption`)."""
 
 from __future__ import annotations
 
@@ -26,9 +30,12 @@ from matplotlib.figure import Figure
 
 from nassd.models import voxel_coordinates
 from nassd.models.inference import run_model, to_device
-from nassd.pictures.figures import (PANEL_INCHES, PROBABILITY_CMAP, colormap, inverse_depth_ticks,
-                                    normal_panel, panel_grid, prediction_figure,
-                                    probability_panel, save_figure, to_numpy)
+from nassd.pictures.figures import (PANEL_INCHES, PROBABILITY_CMAP, add_caption, colormap,
+                                    depth_tick_label, inverse_depth_ticks, normal_panel,
+                                    panel_grid, prediction_figure, probability_panel,
+                                    save_figure, to_numpy)
+
+SLICE_COLUMNS = 4            # NNet slices a row of nnet_slices.png (1560 px wide at most)
 
 
 def plane_index(depth: torch.Tensor, mindepth: float, num_planes: int) -> torch.Tensor:
@@ -81,11 +88,12 @@ def offsets_figure(maps: list, offsets: range, mask, vmax: float) -> Figure:
 
 
 def _plane_depth_axis(ax, mindepth: float, num_planes: int) -> None:
-    """A right axis beside the plane-index y axis, labelled with the planes' depths (m)."""
-    depths = inverse_depth_ticks(mindepth * num_planes / (num_planes - 1), mindepth * num_planes)
+    """A right axis beside the plane-index y axis, labelled with the planes' depths (m), from
+    plane 0 (inf) to the nearest plane, evenly spaced as the planes are."""
+    depths = inverse_depth_ticks(mindepth * num_planes / (num_planes - 1))
     secondary = ax.secondary_yaxis("right")
-    secondary.set_yticks([0.0, *plane_index(depths, mindepth, num_planes)],
-                         ["inf", *(f"{d:.3g}" for d in depths)])
+    secondary.set_yticks(plane_index(depths, mindepth, num_planes),
+                         [depth_tick_label(d) for d in depths])
     secondary.set_ylabel("depth of the plane (m)")
 
 
@@ -141,8 +149,8 @@ def distributions_figure(curves: list, pixels: list, gt_depths: list, predicted_
             ax.axvline(1 / gt, color="tab:red", linestyle="--", label=f"ground truth {gt:.2f} m")
         ax.axvline(1 / predicted, color="black", linewidth=1,
                    label=f"prediction {predicted:.2f} m")
-        depths = inverse_depth_ticks(far / (len(curve) - 1), far)
-        ax.set_xticks([0.0, *(1 / depths)], ["inf", *(f"{d:.3g}" for d in depths)])
+        depths = inverse_depth_ticks(far / (len(curve) - 1))     # plane 0 (inf) to the nearest
+        ax.set_xticks(1 / depths, [depth_tick_label(d) for d in depths])
         ax.set_xlim(-0.5 / far, (len(curve) - 0.5) / far)
         ax.set_ylim(0, max(1e-3, float(curve.max())) * 1.15)
         ax.set_xlabel("depth (m), inverse-depth spacing")
@@ -156,27 +164,43 @@ def distributions_figure(curves: list, pixels: list, gt_depths: list, predicted_
 
 
 def nnet_slices_figure(directions, shares, num_planes: int, mindepth: float) -> Figure:
-    """Each NNet slice's direction (as a normal map) and share of the sum, one column a slice.
+    """Each NNet slice's direction (as a normal map) above its share of the sum, a column a
+    slice, at most :data:`SLICE_COLUMNS` slices a row (more wrap to the next pair of rows).
 
     ``directions``: (S, 3, h, w) unit vectors; ``shares``: (S, h, w) in [0, 1].
     """
     count = len(directions)
     height, width = directions.shape[-2:]
-    fig, axes = panel_grid(2, count, height / width)
+    columns = min(count, SLICE_COLUMNS)
+    rows = -(-count // columns)
+    fig, axes = panel_grid(2 * rows, columns, height / width)
+    for s in range(count, rows * columns):             # the last row's empty cells
+        row = 2 * (s // columns)
+        for ax in axes[row:row + 2, s % columns]:
+            ax.set_axis_off()
     per_slice = num_planes // count
     for s in range(count):
+        row, column = 2 * (s // columns), s % columns
         first, last = s * per_slice, (s + 1) * per_slice - 1
         far = "inf" if first == 0 else f"{mindepth * num_planes / first:.3g}"
         span = f"slice {s}: planes {first}-{last}\n({far} to {mindepth * num_planes / last:.3g} m)"
-        normal_panel(axes[0, s], directions[s], title=f"{span}\ndirection",
-                     legend=s == count - 1)
-        probability_panel(axes[1, s], shares[s], f"slice {s}: share", "|slice| / sum of |slice|")
+        normal_panel(axes[row, column], directions[s], title=f"{span}\ndirection",
+                     legend=s == columns - 1)
+        probability_panel(axes[row + 1, column], shares[s], f"slice {s}: share",
+                          "|slice| / sum of |slice|")
     return fig
 
 
 def draw_all(model, sample: dict, out_dir: Path, device: torch.device, ops: str,
-             pixels: Optional[list[tuple[int, int]]] = None, fmt: str = "png") -> list[Path]:
-    """Write the figures of the module docstring for one sample; returns their paths."""
+             pixels: Optional[list[tuple[int, int]]] = None, fmt: str = "png",
+             caption: Optional[str] = None) -> list[Path]:
+    """Write the figures of the module docstring for one sample, each titled ``caption`` (the
+    model and the sample: :func:`~nassd.pictures.figures.figure_caption`); returns their
+    paths."""
+
+    def save(fig: Figure, name: str) -> Path:
+        return save_figure(add_caption(fig, caption), out_dir / name, fmt)
+
     mvdnet = model.mvdnet
     D, mindepth = mvdnet.num_planes, mvdnet.mindepth
     batch = to_device({k: v[None] for k, v in sample.items() if isinstance(v, torch.Tensor)},
@@ -190,36 +214,34 @@ def draw_all(model, sample: dict, out_dir: Path, device: torch.device, ops: str,
     gt = sample["depth"][0].float()
     valid = torch.isfinite(gt) & (gt >= mindepth) & (gt <= mindepth * D)
     gt_plane = plane_index(gt.clamp_min(1e-6), mindepth, D)
-    written = [save_figure(prediction_figure(sample, output), out_dir / "overview", fmt)]
+    written = [save(prediction_figure(sample, output), "overview")]
 
     k_star = gt_plane.round().long().clamp(0, D - 1)
     offsets = range(-2, 3)
     maps = [probability.gather(0, (k_star + o).clamp(0, D - 1)[None])[0] for o in offsets]
     vmax = max(float(torch.stack(maps)[:, valid].max()) if valid.any() else 1.0, 1e-6)
-    written.append(save_figure(offsets_figure(maps, offsets, valid, vmax),
-                               out_dir / "probability_offsets", fmt))
+    written.append(save(offsets_figure(maps, offsets, valid, vmax), "probability_offsets"))
 
     row = gt.shape[0] // 2 if pixels is None else pixels[0][1]
     gt_row = torch.where(valid[row], gt_plane[row], torch.nan)
-    written.append(save_figure(
+    written.append(save(
         probability_row_figure(probability[:, row, :], row, gt_row,
                                plane_index(depth[row], mindepth, D), mindepth),
-        out_dir / "probability_row", fmt))
+        "probability_row"))
 
     pixels = pixels or default_pixels(valid)
     for u, v in pixels:
         if not (0 <= v < gt.shape[0] and 0 <= u < gt.shape[1]):
             raise ValueError(f"--pixel {u},{v} is outside the {gt.shape[1]}x{gt.shape[0]} image")
-    written.append(save_figure(distributions_figure(
+    written.append(save(distributions_figure(
         [probability[:, v, u] for u, v in pixels], pixels,
         [float(gt[v, u]) if valid[v, u] else None for u, v in pixels],
-        [float(depth[v, u]) for u, v in pixels], mindepth), out_dir / "distributions", fmt))
+        [float(depth[v, u]) for u, v in pixels], mindepth), "distributions"))
 
     slices = nnet_slice_outputs(model, batch, ops)
     if slices is not None:
         magnitude = slices.norm(dim=1)                                     # (S, h, w)
         share = magnitude / magnitude.sum(0, keepdim=True).clamp_min(1e-12)
-        written.append(save_figure(
-            nnet_slices_figure(F.normalize(slices, dim=1), share, D, mindepth),
-            out_dir / "nnet_slices", fmt))
+        written.append(save(nnet_slices_figure(F.normalize(slices, dim=1), share, D, mindepth),
+                            "nnet_slices"))
     return written

@@ -28,12 +28,12 @@ from typing import Optional
 
 import torch
 
-from nassd.data.datasets import ResizedDataset, build_dataset
+from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
 from nassd.data.synthetic import write_synthetic_dataset
 from nassd.evaluation.evaluator import (EvalReport, evaluate_model, format_table, picture_writer,
                                         write_report)
 from nassd.models.inference import run_model, to_device
-from nassd.pictures.figures import save_figure, summary_figure
+from nassd.pictures.figures import figure_caption, save_figure, summary_figure
 from nassd.pictures.inside import draw_all
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
@@ -124,11 +124,14 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
         datasets["demon"] = ResizedDataset(build_dataset("demon", demon_dir, "test", None),
                                            tuple(size))
 
-    def evaluate_all(model, label: str, draw: bool) -> dict[str, EvalReport]:
+    def evaluate_all(model, label: str, draw: bool, checkpoint=None,
+                     step=None) -> dict[str, EvalReport]:
         reports = {}
         for name, dataset in datasets.items():
-            callback = (picture_writer(out_dir / "pictures", name, pictures,
-                                       figure_format) if draw else None)
+            callback = (picture_writer(out_dir / "pictures", name, pictures, figure_format,
+                                       lambda i, d=dataset: figure_caption(
+                                           checkpoint, step, describe_sample(d, i)))
+                        if draw else None)
             reports[name] = evaluate_model(model, dataset, device, depth_range, progress=progress,
                                            desc=f"{label} {name}", on_prediction=callback,
                                            batch_size=4)
@@ -156,13 +159,14 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     else:
         checkpoint, steps = pretrained_path, int(pretrained_ckpt["step"])
         model, _ = model_from_checkpoint(pretrained_ckpt, ops=ops, path=checkpoint)
-    trained = evaluate_all(model.to(device), "trained", draw=True)
-    draw_all(model, shown, out_dir / "viz", device, ops, fmt=figure_format)
+    trained = evaluate_all(model.to(device), "trained", True, checkpoint, steps)
+    caption = figure_caption(checkpoint, steps, describe_sample(datasets["synthetic"], 0))
+    draw_all(model, shown, out_dir / "viz", device, ops, fmt=figure_format, caption=caption)
     summary = save_figure(summary_figure(
         shown, before, run_model(model, shown_batch),
         {f"{name} {state}": reports[name].summary.get("all", {})
          for name in trained for state, reports in (("untrained", untrained),
-                                                    ("trained", trained))}),
+                                                    ("trained", trained))}, caption),
         out_dir / "summary", figure_format)
 
     if pretrained is None:
