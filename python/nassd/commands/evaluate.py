@@ -12,7 +12,7 @@ from nassd.commands.options import add_run_options
 from nassd.evaluation import protocols
 from nassd.evaluation.evaluator import (evaluate_model, flatten, format_report, picture_writer,
                                         write_report)
-from nassd.pictures.figures import add_format_option
+from nassd.pictures.figures import add_format_option, figure_caption
 from nassd.runtime.user_errors import smaller_size_on_out_of_memory, writable_dir
 from nassd.training.config import parse_size
 
@@ -70,7 +70,8 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-    from nassd.data.datasets import STEREO_DATASETS, ResizedDataset, build_dataset
+    from nassd.data.datasets import (STEREO_DATASETS, ResizedDataset, build_dataset,
+                                     describe_sample)
     from nassd.runtime.distributed import choose_device
 
     if args.batch_size < 1:
@@ -100,6 +101,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                                normal_decoding=protocols.normal_decoding(
                                                    args.protocol)), args.size)
         size = "x".join(map(str, args.size)) if args.size else "native-size"
+        caption = (lambda i, d=dataset: figure_caption(checkpoint, ckpt["step"],
+                                                       describe_sample(d, i)))
         with smaller_size_on_out_of_memory(f"{size} images of --data {name}={path}"):
             report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                     args.amp, args.max_samples, not args.no_progress,
@@ -107,7 +110,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                     protocol=args.protocol,
                                     on_prediction=picture_writer(args.out_dir / "pictures",
                                                                  label, args.pictures,
-                                                                 args.figure_format))
+                                                                 args.figure_format, caption))
         if not report.summary.get("all", {}).get("images"):
             raise ValueError(f"--data {name}={path}: no image has ground truth to score "
                              f"(finite depth in [{depth_range[0]:g}, {depth_range[1]:g}] m, the "
