@@ -45,8 +45,8 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray,
     return path
 
 
-def read_ply(path: str | Path) -> dict[str, np.ndarray]:
-    """The vertex properties of a binary little-endian PLY written by :func:`write_ply`."""
+def _binary_header(path: str | Path) -> tuple[bytes, list[str], int]:
+    """A binary little-endian PLY's bytes, its header lines and where the header ends."""
     data = Path(path).read_bytes()
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply\n") or end < 0:
@@ -54,6 +54,12 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
     header = data[:end].decode("ascii").splitlines()
     if "format binary_little_endian 1.0" not in header:
         raise ValueError(f"{path}: only binary little-endian PLY files are read")
+    return data, header, end
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """The vertex properties of a binary little-endian PLY written by :func:`write_ply`."""
+    data, header, end = _binary_header(path)
     count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
     kinds = {"float": "<f4", "uchar": "u1"}
     fields = [(line.split()[2], kinds[line.split()[1]]) for line in header
@@ -66,13 +72,7 @@ def read_mesh_ply(path: str | Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The vertex properties and the (M, 3) int64 triangles of a binary little-endian PLY mesh
     (as COLMAP's Poisson and Delaunay meshing write them: ``element vertex`` with float and
     uchar properties, then ``element face`` with one ``property list <count> <index>``)."""
-    data = Path(path).read_bytes()
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply\n") or end < 0:
-        raise ValueError(f"{path}: not a PLY file")
-    header = data[:end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in header:
-        raise ValueError(f"{path}: only binary little-endian PLY files are read")
+    data, header, end = _binary_header(path)
     kinds = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1",
              "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4"}
     elements: list[tuple[str, int, list[str]]] = []
