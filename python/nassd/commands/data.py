@@ -7,11 +7,12 @@ from pathlib import Path
 
 from nassd.data.prepare_normals import prepare_normals
 from nassd.data.synthetic import TEXTURE_STYLES, write_synthetic_dataset
+from nassd.data.synthetic.realism import REALISM_PARTS, Realism
 
 
 def add_synth_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``synth OUT --scenes N [--views V --height H --width W --seed S
-    --textures solid|photo --workers N]``."""
+    --textures solid|photo --realism [PARTS] --workers N]``."""
     parser = subparsers.add_parser(
         "synth", help="write a synthetic dataset in the DeMoN layout",
         description="Render random scenes of textured and textureless planes, boxes and "
@@ -26,6 +27,13 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
                         help="solid: smooth solid textures in rooms (default; no extra "
                              "package); photo: photographs (scikit-image's data images) on "
                              "rooms and open scenes, DeMoN-like camera paths")
+    parser.add_argument("--realism", type=_realism, nargs="?", const=Realism.parse("all"),
+                        default=Realism(), metavar="PARTS",
+                        help="with --textures photo: closer to real captures; PARTS a "
+                             f"comma-separated list of {', '.join(REALISM_PARTS)} (default "
+                             "all): area lights with shadows, per-view exposure / white "
+                             "balance / noise / blur / JPEG, wider intrinsics and DeMoN-like "
+                             "parallax")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes rendering scenes (default 1; the files do not depend "
                              "on it)")
@@ -38,8 +46,16 @@ def run_synth(args: argparse.Namespace) -> None:
         raise NotADirectoryError(f"{args.out} is a file, not a folder: give a folder to write "
                                  "the data set into")
     scenes = write_synthetic_dataset(args.out, args.scenes, args.views, args.height, args.width,
-                                     args.seed, textures=args.textures, workers=args.workers)
+                                     args.seed, textures=args.textures, workers=args.workers,
+                                     realism=args.realism)
     print(f"wrote {len(scenes)} scenes of {args.views} views to {args.out}")
+
+
+def _realism(text: str) -> Realism:
+    try:
+        return Realism.parse(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def add_prepare_normals_parser(subparsers) -> argparse.ArgumentParser:

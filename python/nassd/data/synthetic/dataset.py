@@ -8,7 +8,7 @@ Files written under ``out_dir`` (read back by demon.DemonDataset)::
 
     train.txt, test.txt                 scene names; the last ``test_fraction`` of the scenes
                                         are test scenes (a single scene is listed in both)
-    scene_KKKKK/NNNN.png                lossless RGB frames
+    scene_KKKKK/NNNN.png                lossless RGB frames (NNNN.jpg with realism photometric)
     scene_KKKKK/NNNN.npy                (H, W) float32 exact z-depth in metres (all valid)
     scene_KKKKK/NNNN_labels.npy         (H, W) uint8 flags: 1 planar surface, 2 textureless
     scene_KKKKK/cam.txt                 3x3 K shared by the views
@@ -30,6 +30,10 @@ from nassd.data.normal_files import nas_normal_path, write_nas_normal
 from nassd.data.synthetic.cameras import (free_space, look_at, random_intrinsics, random_rotation,
                                           yaw_rotation)
 from nassd.data.synthetic.photo import random_path_views, random_photo_scene
+from nassd.data.synthetic.photometric import develop, encode_jpeg, random_photometry
+from nassd.data.synthetic.realism import (CAMERA_STREAM, LIGHT_STREAM, PARALLAX,
+                                          PHOTOMETRIC_STREAM, Realism, random_lights,
+                                          random_wide_intrinsics)
 from nassd.data.synthetic.scene import Box, Room, Scene, Sphere, Texture
 
 _TEXTURE_KINDS = ("sinusoids", "checker", "noise")
@@ -120,15 +124,21 @@ TEXTURE_STYLES = ("solid", "photo")
 
 
 def scene_frames(seed: int, index: int, views: int, height: int, width: int,
-                 textures: str = "solid") -> tuple[np.ndarray, list[dict]]:
+                 textures: str = "solid",
+                 realism: Realism | None = None) -> tuple[np.ndarray, list[dict]]:
     """Scene ``index`` of the data set of ``seed``: its K (3, 3) and rendered views.
 
     ``textures`` "solid": rooms of solid textures, views 0.1-0.35 m around the first
     (:func:`random_scene`, :func:`random_views`); "photo": photographed rooms and open scenes,
-    views along a camera path (photo.py). Depends only on (seed, index).
+    views along a camera path (photo.py). ``realism`` (photo only, realism.py): its switches;
+    with ``photometric`` each view also carries its :class:`Photometry` as ``"photometry"``
+    and ``image`` is the developed image (before JPEG). Depends only on (seed, index).
     """
     if textures not in TEXTURE_STYLES:
         raise ValueError(f"textures must be one of {', '.join(TEXTURE_STYLES)}, got {textures!r}")
+    realism = realism or Realism()
+    if realism and textures != "photo":
+        raise ValueError(f"realism ({realism}) needs textures='photo', got {textures!r}")
     rng = np.random.default_rng([seed, index])
     if textures == "solid":
         scene = random_scene(rng)
@@ -138,18 +148,35 @@ def scene_frames(seed: int, index: int, views: int, height: int, width: int,
 
     scene = random_photo_scene(rng)
     K = random_intrinsics(rng, height, width)
-    return K, random_path_views(scene, rng, K, views, height, width)
+    if realism.lights:
+        scene.lights, scene.ambient = random_lights(
+            scene, np.random.default_rng([seed, index, LIGHT_STREAM]))
+    if realism.cameras:
+        K = random_wide_intrinsics(np.random.default_rng([seed, index, CAMERA_STREAM]),
+                                   height, width)
+    frames = random_path_views(scene, rng, K, views, height, width,
+                               parallax=PARALLAX if realism.cameras else None)
+    if realism.photometric:
+        for view, frame in enumerate(frames):
+            view_rng = np.random.default_rng([seed, index, PHOTOMETRIC_STREAM, view])
+            frame["photometry"] = random_photometry(view_rng, width)
+            frame["image"] = develop(frame["image"], frame["photometry"], view_rng)
+    return K, frames
 
 
 def _write_scene(out_dir: Path, index: int, seed: int, views: int, height: int, width: int,
-                 textures: str) -> str:
-    K, frames = scene_frames(seed, index, views, height, width, textures)
+                 textures: str, realism: Realism) -> str:
+    K, frames = scene_frames(seed, index, views, height, width, textures, realism)
     name = f"scene_{index:05d}"
     scene_dir = out_dir / name
     scene_dir.mkdir(exist_ok=True)
     for i, frame in enumerate(frames):
         stem = f"{i:04d}"
-        write_rgb(scene_dir / f"{stem}.png", frame["image"])
+        quality = frame["photometry"].jpeg_quality if "photometry" in frame else None
+        if quality is None:
+            write_rgb(scene_dir / f"{stem}.png", frame["image"])
+        else:
+            (scene_dir / f"{stem}.jpg").write_bytes(encode_jpeg(frame["image"], quality))
         np.save(scene_dir / f"{stem}.npy", frame["depth"])
         np.save(scene_dir / f"{stem}_labels.npy", frame["labels"])
         write_nas_normal(nas_normal_path(scene_dir, stem), torch.from_numpy(frame["normal"]))
@@ -161,12 +188,12 @@ def _write_scene(out_dir: Path, index: int, seed: int, views: int, height: int, 
 def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene: int = 3,
                             height: int = 480, width: int = 640, seed: int = 0,
                             test_fraction: float = 0.2, textures: str = "solid",
-                            workers: int = 1) -> list[Path]:
+                            workers: int = 1, realism: Realism | None = None) -> list[Path]:
     """Write ``num_scenes`` random scenes of ``views_per_scene`` views in the layout above.
 
     ``textures``: "solid" or "photo" (:func:`scene_frames`; "photo" needs scikit-image's data
-    images, textures.py). ``workers`` > 1 renders scenes in that many processes; the files do
-    not depend on it.
+    images, textures.py). ``realism``: the switches of realism.py (photo only; default all off).
+    ``workers`` > 1 renders scenes in that many processes; the files do not depend on it.
 
     Returns:
         The scene folders written, in order.
@@ -178,9 +205,12 @@ def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene:
         raise ValueError(f"textures must be one of {', '.join(TEXTURE_STYLES)}, got {textures!r}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    realism = realism or Realism()
+    if realism and textures != "photo":
+        raise ValueError(f"realism ({realism}) needs textures='photo', got {textures!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(out_dir, k, seed, views_per_scene, height, width, textures)
+    jobs = [(out_dir, k, seed, views_per_scene, height, width, textures, realism)
             for k in range(num_scenes)]
     if workers == 1:
         names = [_write_scene(*job) for job in jobs]

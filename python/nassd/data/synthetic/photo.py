@@ -103,12 +103,15 @@ def random_photo_scene(rng: np.random.Generator, layout: str | None = None) -> S
 
 def random_path_views(scene: Scene, rng: np.random.Generator, K: np.ndarray, views: int,
                       height: int, width: int, step: float | None = None,
-                      min_depth: float = 0.5, attempts: int = 200) -> list[dict]:
+                      min_depth: float = 0.5, attempts: int = 200,
+                      parallax: tuple[float, float] | None = None) -> list[dict]:
     """Render ``views`` views along a camera path, ``step`` metres apart, at a common target.
 
     The path runs mostly sideways to the gaze (as a hand-held or robot camera pans), with some
     forward and vertical motion; each view aims at the target give or take 0.2 m and rolls up to
-    3 degrees. ``step`` None draws it per :data:`_STEP` of the scene's layout. A path is redrawn
+    3 degrees. ``step`` None draws it per :data:`_STEP` of the scene's layout, or, with
+    ``parallax`` (low, high), as a log-uniform fraction in that range of the first view's median
+    depth (the baseline / depth ratio of real pairs, realism.py). A path is redrawn
     when a camera is not in free space or sees more than 2% of its pixels nearer than
     ``min_depth`` (checked on a depth map at 1/8 of the resolution before rendering).
     Returns the :meth:`Scene.render` dicts with the pose ``P`` (4, 4) added.
@@ -119,7 +122,13 @@ def random_path_views(scene: Scene, rng: np.random.Generator, K: np.ndarray, vie
     reach = (1.5, 6.0) if layout == "room" else (5.0, 18.0)
     small = np.diag([1 / 8, 1 / 8, 1.0]) @ K
     for _ in range(attempts):
-        spacing = step if step is not None else float(np.exp(rng.uniform(*np.log(_STEP[layout]))))
+        if step is not None:
+            spacing = step
+        elif parallax is not None:
+            ratio = float(np.exp(rng.uniform(*np.log(parallax))))
+            spacing = 0.0                                          # set at view 0
+        else:
+            spacing = float(np.exp(rng.uniform(*np.log(_STEP[layout]))))
         start = np.array([*rng.uniform(0.5, size[:2] - 0.5), rng.uniform(*eye_height)])
         heading = rng.uniform(0, 2 * np.pi)
         distance = rng.uniform(*reach)
@@ -141,6 +150,8 @@ def random_path_views(scene: Scene, rng: np.random.Generator, K: np.ndarray, vie
             near = scene.depth(small, P, max(1, height // 8), max(1, width // 8))
             if (near < min_depth).mean() > 0.02:
                 break
+            if view == 0 and step is None and parallax is not None:
+                spacing = ratio * float(np.median(near))
             poses.append(P)
         if len(poses) == views:
             return [{**scene.render(K, P, height, width), "P": P} for P in poses]

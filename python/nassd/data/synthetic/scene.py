@@ -6,8 +6,9 @@ inward) normal, texture coordinates in its own frame, a surface index and the ax
 nearest to the normal (``surface_at``). Textures are functions of the surface point: solid ones
 of the 3D point in the primitive's frame (no seams), photographs (textures.py) of the two
 coordinates across the normal axis (planar mapping: exact on planes, a cube mapping on
-spheres). Shading is Lambertian under a directional light, which is view-independent, so the
-views of a scene are photometrically consistent.
+spheres). Shading is Lambertian under a directional light, or, when the scene has ``lights``,
+under area lights with inverse-square falloff and shadows (lighting.py); both are
+view-independent, so the views of a scene are photometrically consistent.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nassd.data.synthetic.lighting import AreaLight, irradiance
+from nassd.data.synthetic.photometric import linear_to_srgb, srgb_to_linear
 from nassd.data.synthetic.textures import sample_photo
 
 _EPS = 1e-9
@@ -210,13 +213,18 @@ class Sphere:
 
 @dataclass
 class Scene:
-    """A room with objects in it and a light; ``render`` gives exact images, depth and normals."""
+    """A room with objects in it and a light; ``render`` gives exact images, depth and normals.
+
+    ``light`` is the unit direction towards a directional light; a non-empty ``lights`` (area
+    lights, lighting.py) replaces it, with ``ambient`` their ambient term.
+    """
 
     room: Room
     objects: list
     light: np.ndarray
     ambient: float = 0.4
     layout: str = "room"                  # "room" or "open" (photo.py)
+    lights: list[AreaLight] = field(default_factory=list)
 
     @property
     def primitives(self) -> list:
@@ -273,8 +281,15 @@ class Scene:
                 albedo[hit[on]] = texture.albedo(coords[on], axis[on], footprint[on])
                 if texture.kind == "constant":
                     labels[hit[on]] |= 2
-        shade = self.ambient + (1 - self.ambient) * np.clip(normal @ self.light, 0.0, None)
-        image = np.clip(albedo * shade[:, None], 0.0, 1.0)
+        if self.lights:
+            # light adds in linear intensity; albedos (photographs) are sRGB-encoded
+            shade = irradiance(self.lights, self.ambient, self.objects,
+                               origin + depth[:, None] * dirs, normal)
+            image = linear_to_srgb(np.clip(srgb_to_linear(np.clip(albedo, 0.0, 1.0))
+                                           * shade[:, None], 0.0, 1.0))
+        else:
+            shade = self.ambient + (1 - self.ambient) * np.clip(normal @ self.light, 0.0, None)
+            image = np.clip(albedo * shade[:, None], 0.0, 1.0)
         return {
             "image": np.round(image * 255).astype(np.uint8).reshape(height, width, 3),
             "depth": depth.reshape(height, width).astype(np.float32),
