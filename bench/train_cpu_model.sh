@@ -9,16 +9,19 @@
 # training time budget (default 5700: about 5000 steps on a 2-core VM). Then:
 #   models/nassd_synthetic_bf16.pt   the last checkpoint's weights in bf16, its config, the commit
 #   bench/results/cpu-model.json     trained vs untrained, synthetic test scenes and DeMoN samples
-# NASSD_COMMIT names the commit (default: git rev-parse --short HEAD). The steps done within the
-# time budget depend on the machine; the file records them. Run again on the same WORK, the
-# script continues the run from its latest checkpoint (exactly: weights, optimizer, step, data
-# order, RNG) for another SECONDS, then exports and scores the new last checkpoint.
+# NASSD_REALISM passes --realism to `nassd synth` (default none: the data of the shipped model;
+# e.g. all, or lights,photometric). NASSD_COMMIT names the commit (default: git rev-parse --short
+# HEAD). The steps done within the time budget depend on the machine; the file records them.
+# Run again on the same WORK, the script continues the run from its latest checkpoint (exactly:
+# weights, optimizer, step, data order, RNG) for another SECONDS, then exports and scores the new
+# last checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:?usage: train_cpu_model.sh WORK [SECONDS]}
 BUDGET=${2:-5700}
 DEMON=${NASSD_SAMPLE_DATA:-../shared/data/demon_samples}
 COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
+REALISM=${NASSD_REALISM:-none}
 PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 nassd() { "$PY" -m nassd.cli "$@"; }
@@ -29,7 +32,7 @@ SETS=()
 for kv in "${MODEL[@]}"; do SETS+=(--set "model.$kv"); done
 
 [ -f "$WORK/data/train.txt" ] || nassd synth "$WORK/data" --scenes 300 --views 3 --height 240 \
-  --width 320 --seed 0 --textures photo --workers "$(nproc)"
+  --width 320 --seed 0 --textures photo --realism "$REALISM" --workers "$(nproc)"
 RESUME=()
 compgen -G "$WORK/run/checkpoints/step_*.pt" > /dev/null && RESUME=(--resume)
 # Crops of 128x160 keep the focal length of the 240x320 images (the model is run at 240x320);

@@ -34,7 +34,7 @@ class AreaLight:
     center: np.ndarray
     size: float
     power: float
-    grid: int = 2
+    grid: int = 3
 
     def samples(self) -> np.ndarray:
         """(grid^2, 3) sample points: the cell centres of the square."""
