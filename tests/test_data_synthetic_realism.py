@@ -6,6 +6,7 @@ from data_helpers import warp_to_reference
 from nassd.cli import main as cli_main
 from nassd.data.demon import DemonDataset
 from nassd.data.synthetic.dataset import scene_frames, write_synthetic_dataset
+from nassd.data.synthetic.furniture import random_furniture
 from nassd.data.synthetic.lighting import irradiance
 from nassd.data.synthetic.photo import random_photo_scene
 from nassd.data.synthetic.photometric import Photometry
@@ -65,7 +66,8 @@ def test_area_light_shading_is_the_same_in_every_view():
         warped, valid = warp_to_reference(image, depth, Kt, T)
         seen, _ = warp_to_reference(torch.from_numpy(src["depth"])[None], depth, Kt, T)
         v, u = torch.meshgrid(torch.arange(96.0), torch.arange(128.0), indexing="ij")
-        rays = torch.linalg.inv(Kt) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1).double()
+        pixels = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1).double()
+        rays = torch.linalg.inv(Kt) @ pixels
         z = (T[:3, :3] @ (rays * depth.double().reshape(1, -1)) + T[:3, 3:])[2].reshape(96, 128)
         visible = valid & ((seen[0] - z).abs() < 0.01 * z)
         assert visible.float().mean() > 0.3
@@ -123,6 +125,39 @@ def test_bad_realism_is_refused_by_name(tmp_path, capsys):
         cli_main(["synth", str(tmp_path), "--scenes", "1", "--textures", "photo",
                   "--realism", "fog"])
     assert "--realism" in capsys.readouterr().err
-    assert str(Realism.parse("all")) == "lights,photometric,cameras"
+    assert str(Realism.parse("all")) == "lights,photometric,cameras,furniture"
     assert not Realism.parse("none") and Realism.parse("cameras") == Realism(cameras=True)
     assert Photometry().jpeg_quality is None
+
+
+@pytest.mark.parametrize("layout", ["room", "open"])
+def test_furniture_rests_on_the_floor_inside_the_room_with_thin_parts(layout):
+    thin, count = 0, 0
+    for seed in range(6):
+        scene = random_photo_scene(np.random.default_rng(seed), layout)
+        boxes = random_furniture(scene, np.random.default_rng([seed, 4]))
+        again = random_furniture(scene, np.random.default_rng([seed, 4]))
+        assert all(np.array_equal(a.center, b.center) and np.array_equal(a.half, b.half)
+                   for a, b in zip(boxes, again)) and len(boxes) == len(again)
+        for box in boxes:
+            corners = box.center + (np.array(list(np.ndindex(2, 2, 2))) * 2 - 1) * box.half \
+                @ box.rotation.T
+            assert corners[:, 2].min() > -1e-9 and (corners <= scene.room.size + 1e-9).all()
+            assert (corners[:, :2] >= -1e-9).all() and box.planar
+        # every piece stands on the floor: some box of it reaches z = 0
+        assert any(abs((b.center - np.abs(b.rotation) @ b.half)[2]) < 1e-9 for b in boxes)
+        thin += sum(min(b.half[:2]) < 0.08 for b in boxes)
+        count += len(boxes)
+    assert count > 6 and thin > 0
+
+
+def test_furniture_adds_objects_and_keeps_the_cameras_intrinsics():
+    changed = 0
+    for index in range(3):
+        K, frames = _frames(index)
+        K_f, furnished = _frames(index, Realism(furniture=True))
+        assert np.array_equal(K, K_f)
+        changed += sum(int((a["depth"] != b["depth"]).sum()) for a, b in zip(frames, furnished))
+        _, again = _frames(index, Realism(furniture=True))
+        assert all(np.array_equal(a["image"], b["image"]) for a, b in zip(furnished, again))
+    assert changed > 0

@@ -33,7 +33,7 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
                              f"comma-separated list of {', '.join(REALISM_PARTS)} (default "
                              "all): area lights with shadows, per-view exposure / white "
                              "balance / noise / blur / JPEG, wider intrinsics and DeMoN-like "
-                             "parallax")
+                             "parallax, tables / shelves / stools and thin poles")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes rendering scenes (default 1; the files do not depend "
                              "on it)")

@@ -29,10 +29,11 @@ from nassd.data.io import PathLike, write_rgb
 from nassd.data.normal_files import nas_normal_path, write_nas_normal
 from nassd.data.synthetic.cameras import (free_space, look_at, random_intrinsics, random_rotation,
                                           yaw_rotation)
+from nassd.data.synthetic.furniture import random_furniture
 from nassd.data.synthetic.photo import random_path_views, random_photo_scene
 from nassd.data.synthetic.photometric import develop, encode_jpeg, random_photometry
-from nassd.data.synthetic.realism import (CAMERA_STREAM, LIGHT_STREAM, PARALLAX,
-                                          PHOTOMETRIC_STREAM, Realism, random_lights,
+from nassd.data.synthetic.realism import (CAMERA_STREAM, FURNITURE_STREAM, LIGHT_STREAM,
+                                          PARALLAX, PHOTOMETRIC_STREAM, Realism, random_lights,
                                           random_wide_intrinsics)
 from nassd.data.synthetic.scene import Box, Room, Scene, Sphere, Texture
 
@@ -148,6 +149,9 @@ def scene_frames(seed: int, index: int, views: int, height: int, width: int,
 
     scene = random_photo_scene(rng)
     K = random_intrinsics(rng, height, width)
+    if realism.furniture:
+        scene.objects += random_furniture(scene,
+                                          np.random.default_rng([seed, index, FURNITURE_STREAM]))
     if realism.lights:
         scene.lights, scene.ambient = random_lights(
             scene, np.random.default_rng([seed, index, LIGHT_STREAM]))

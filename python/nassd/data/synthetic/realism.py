@@ -10,9 +10,11 @@
   up to 6% of the size off-centre) and camera steps set by the parallax: the step is a
   log-uniform 0.02-0.25 of the first view's median depth, the range of baseline / depth
   measured on the DeMoN samples (bench/RESULTS.md, "Synthetic data closer to real captures").
+- ``furniture``: tables, shelves and stools of boxes, and thin poles (furniture.py).
 
 The draws these add come from their own random streams of (seed, scene), so ``lights`` and
-``photometric`` leave a scene's geometry, textures and cameras as they are without them, and
+``photometric`` leave a scene's geometry, textures and cameras as they are without them
+(``furniture`` adds objects, the others stay), and
 with every switch off a scene is the one the photo style always gave.
 """
 
@@ -25,10 +27,10 @@ import numpy as np
 from nassd.data.synthetic.lighting import AreaLight, light_power
 from nassd.data.synthetic.scene import Scene
 
-REALISM_PARTS = ("lights", "photometric", "cameras")
+REALISM_PARTS = ("lights", "photometric", "cameras", "furniture")
 PARALLAX = (0.02, 0.25)          # camera step / median depth of the first view, log-uniform
 # the sub-streams of numpy.random.default_rng([seed, index, stream])
-LIGHT_STREAM, CAMERA_STREAM, PHOTOMETRIC_STREAM = 1, 2, 3
+LIGHT_STREAM, CAMERA_STREAM, PHOTOMETRIC_STREAM, FURNITURE_STREAM = 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,7 @@ class Realism:
     lights: bool = False
     photometric: bool = False
     cameras: bool = False
+    furniture: bool = False
 
     @classmethod
     def parse(cls, text: str) -> "Realism":
