@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from nassd.data.synthetic.photometric import (Photometry, add_sensor_noise, blur, blur_kernel,
-                                              develop, encode_jpeg, linear_to_srgb,
+from nassd.data.synthetic.photometric import (Photometry, add_sensor_noise, auto_exposure, blur,
+                                              blur_kernel, develop, encode_jpeg, linear_to_srgb,
                                               random_photometry, srgb_to_linear)
 
 
@@ -28,6 +28,15 @@ def test_exposure_scales_the_linear_mean_by_the_gain_until_clipping():
     # a gain that drives everything past 1 clips to white
     assert (develop(image, Photometry(exposure=100.0), rng) == 255).all()
     assert np.array_equal(develop(image, Photometry(), rng), image)
+
+
+def test_auto_exposure_brings_the_mean_to_the_target_within_its_range():
+    image = _image(low=10, high=120)
+    gain = auto_exposure(image, 0.2)
+    out = srgb_to_linear(develop(image, Photometry(exposure=gain), np.random.default_rng(0)) / 255)
+    assert gain > 1 and out.mean() == pytest.approx(0.2, rel=0.01)
+    assert auto_exposure(np.zeros((4, 4, 3), np.uint8), 0.2) == 8.0
+    assert auto_exposure(np.full((4, 4, 3), 255, np.uint8), 0.2) == 0.25
 
 
 def test_white_balance_scales_each_channel():
@@ -91,7 +100,7 @@ def test_random_photometry_is_deterministic_and_in_range():
     assert a == random_photometry(np.random.default_rng(5), 320)
     assert a != random_photometry(np.random.default_rng(6), 320)
     draws = [random_photometry(np.random.default_rng(s), 640) for s in range(50)]
-    assert all(0.6 <= d.exposure <= 1.6 and d.white_balance[1] == 1.0 for d in draws)
+    assert all(0.75 <= d.exposure <= 1.33 and d.white_balance[1] == 1.0 for d in draws)
     assert all(60 <= d.jpeg_quality <= 95 and d.motion <= 4.0 for d in draws)
     assert len({d.jpeg_quality for d in draws}) > 10
 

@@ -18,6 +18,7 @@ Files written under ``out_dir`` (read back by demon.DemonDataset)::
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -31,7 +32,8 @@ from nassd.data.synthetic.cameras import (free_space, look_at, random_intrinsics
                                           yaw_rotation)
 from nassd.data.synthetic.furniture import random_furniture
 from nassd.data.synthetic.photo import random_path_views, random_photo_scene
-from nassd.data.synthetic.photometric import develop, encode_jpeg, random_photometry
+from nassd.data.synthetic.photometric import (BRIGHTNESS, auto_exposure, develop, encode_jpeg,
+                                              random_photometry)
 from nassd.data.synthetic.realism import (CAMERA_STREAM, FURNITURE_STREAM, LIGHT_STREAM,
                                           PARALLAX, PHOTOMETRIC_STREAM, Realism, random_lights,
                                           random_wide_intrinsics)
@@ -161,9 +163,13 @@ def scene_frames(seed: int, index: int, views: int, height: int, width: int,
     frames = random_path_views(scene, rng, K, views, height, width,
                                parallax=PARALLAX if realism.cameras else None)
     if realism.photometric:
+        scene_rng = np.random.default_rng([seed, index, PHOTOMETRIC_STREAM])
+        brightness = float(np.exp(scene_rng.uniform(*np.log(BRIGHTNESS))))
         for view, frame in enumerate(frames):
             view_rng = np.random.default_rng([seed, index, PHOTOMETRIC_STREAM, view])
-            frame["photometry"] = random_photometry(view_rng, width)
+            jittered = random_photometry(view_rng, width)
+            frame["photometry"] = dataclasses.replace(
+                jittered, exposure=jittered.exposure * auto_exposure(frame["image"], brightness))
             frame["image"] = develop(frame["image"], frame["photometry"], view_rng)
     return K, frames
 

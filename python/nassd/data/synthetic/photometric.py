@@ -9,7 +9,9 @@ sRGB-encoded; the effects act in linear intensity, in the order of a camera's pi
     I = I + sqrt(shot * I) n1 + read n2        # n1, n2 ~ N(0, 1): variance shot * I + read^2
     out = round(255 * linear_to_srgb(clip(I, 0, 1)))
 
-then JPEG at ``jpeg_quality`` when writing the frame (:func:`encode_jpeg`).
+then JPEG at ``jpeg_quality`` when writing the frame (:func:`encode_jpeg`). The exposure of a
+data set's view is an auto-exposure (:func:`auto_exposure`: the gain bringing the view's mean
+linear intensity to a target drawn per scene from :data:`BRIGHTNESS`) times a per-view jitter.
 """
 
 from __future__ import annotations
@@ -22,7 +24,11 @@ from PIL import Image
 
 # Draw ranges of :func:`random_photometry`: mild effects, as in hand-held indoor captures.
 # Blur lengths are pixels at a width of 320 and scale with the width.
-_EXPOSURE = (0.6, 1.6)            # log-uniform
+_EXPOSURE = (0.75, 1.33)          # jitter about the auto-exposure, log-uniform
+# Auto-exposure targets, mean linear intensity, log-uniform: the two DeMoN samples have 0.10
+# (SUN3D) and 0.28 (MVS).
+BRIGHTNESS = (0.08, 0.3)
+_AUTO_GAIN = (0.25, 8.0)          # the range of an auto-exposure's gain
 _WHITE_BALANCE = (0.85, 1.15)     # red and blue gains against green, log-uniform
 _SHOT = (1e-4, 2e-3)              # variance per unit linear intensity, log-uniform
 _READ = (5e-4, 5e-3)              # standard deviation, linear, log-uniform
@@ -69,6 +75,13 @@ def random_photometry(rng: np.random.Generator, width: int) -> Photometry:
                       motion=float(rng.uniform(*_MOTION)) * scale,
                       motion_angle=float(rng.uniform(0, np.pi)),
                       jpeg_quality=int(rng.integers(_JPEG[0], _JPEG[1] + 1)))
+
+
+def auto_exposure(image: np.ndarray, target: float) -> float:
+    """The gain taking the mean linear intensity of an (H, W, 3) uint8 image to ``target``,
+    limited to 1/4-8 (a camera's exposure range about its nominal setting)."""
+    mean = float(srgb_to_linear(image.astype(np.float64) / 255.0).mean())
+    return float(np.clip(target / max(mean, 1e-6), *_AUTO_GAIN))
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:

@@ -3,9 +3,10 @@
 - ``lights``: shading by 1-2 ceiling area lights (a large high one in the open layout), with
   inverse-square falloff, soft shadows and a little ambient light (lighting.py), instead of a
   directional light. Geometry-only: the same in every view of a scene.
-- ``photometric``: per view, exposure and white-balance gains, shot and read noise, a mild
-  defocus and motion blur, and JPEG frames at a random quality (photometric.py). The image
-  alone changes; depth, normals and poses are exact.
+- ``photometric``: per view, an exposure (auto-exposure to a brightness drawn per scene,
+  jittered) and white-balance gains, shot and read noise, a mild defocus and motion blur, and
+  JPEG frames at a random quality (photometric.py). The image alone changes; depth, normals and
+  poses are exact.
 - ``cameras``: a wider range of intrinsics (focal length 0.55-1.3 image widths, principal point
   up to 6% of the size off-centre) and camera steps set by the parallax: the step is a
   log-uniform 0.02-0.25 of the first view's median depth, the range of baseline / depth
@@ -14,8 +15,8 @@
 
 The draws these add come from their own random streams of (seed, scene), so ``lights`` and
 ``photometric`` leave a scene's geometry, textures and cameras as they are without them
-(``furniture`` adds objects, the others stay), and
-with every switch off a scene is the one the photo style always gave.
+(``furniture`` adds objects, the others stay), and with every switch off a scene is the one the
+photo style always gave.
 """
 
 from __future__ import annotations
