@@ -147,8 +147,6 @@ def scene_frames(seed: int, index: int, views: int, height: int, width: int,
         scene = random_scene(rng)
         K = random_intrinsics(rng, height, width)
         return K, random_views(scene, rng, K, views, height, width)
-    # imported here: synthetic_photo builds on this module's camera helpers
-
     scene = random_photo_scene(rng)
     K = random_intrinsics(rng, height, width)
     if realism.furniture:
