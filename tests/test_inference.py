@@ -6,6 +6,7 @@ import sys
 import pytest
 import torch
 
+from model_helpers import randomise_batch_norms
 from nassd.models import MVDNet
 from nassd.models.inference import (DEPTH_TOLERANCE, FastInference, agrees, depth_agreement,
                                     fast_inference)
@@ -58,6 +59,18 @@ def test_compile_failure_falls_back_to_eager(batch, eager_depth):
     assert "no compiler here" in runner.fallback_reason and not runner.compiled
     torch.testing.assert_close(out.depth, eager_depth)
     torch.testing.assert_close(runner(*batch).depth, eager_depth)  # eager for good
+
+
+def test_a_model_in_train_mode_is_evaluated_in_eval_mode(batch):
+    # BatchNorm with running statistics unlike any batch's: train and eval mode differ.
+    eager = randomise_batch_norms(tiny_model(seed=3)).eval()
+    with torch.no_grad():
+        expected = eager(*batch)
+    model = randomise_batch_norms(tiny_model(seed=3)).train()
+    runner = FastInference(model, amp="none", channels_last=False, compile=False)
+    out = runner(*batch)
+    torch.testing.assert_close(out.depth, expected.depth)
+    torch.testing.assert_close(out.normal, expected.normal)
 
 
 def test_depth_agreement_and_tolerance():

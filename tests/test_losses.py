@@ -54,6 +54,20 @@ def test_terms_are_masked_huber_losses_with_the_paper_weights():
     assert (out.normal.grad[~n_mask] == 0).all()
 
 
+def test_a_fronto_parallel_normal_counts_as_known():
+    # n = (0, 0, -1) has two components exactly 0; only the zero vector means "no normal".
+    out, depth_gt, _, K = _sample()
+    normal_gt = torch.zeros(B, 3, H, W)
+    normal_gt[:, 2] = -1.0
+    normal_gt[1, :, :4] = 0.0  # no ground-truth normal here
+    terms = NASLoss(0.5, 16, ops="reference")(out, depth_gt, normal_gt, K)
+    known = torch.ones(B, 1, H, W, dtype=torch.bool)
+    known[1, :, :4] = False
+    known = known.expand(B, 3, H, W)
+    assert terms["normal"] > 0
+    torch.testing.assert_close(terms["normal"], _huber(out.normal[known], normal_gt[known]))
+
+
 def test_perfect_prediction_has_zero_loss():
     _, depth_gt, normal_gt, K = _sample()
     out = MVDNetOutput(depth_init=depth_gt.clone(), depth=depth_gt.clone(), normal=normal_gt.clone())

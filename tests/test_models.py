@@ -11,7 +11,8 @@ import torch.nn.functional as F
 from model_helpers import TINY, intrinsics, plane_scene, random_inputs, single_thread, tiny_mvdnet
 from nassd.losses import NASLoss
 from nassd.models import (ConsistencyModule, MVDNet, NASModel, NormalHead, plane_depths,
-                          soft_argmin_depth, upsample_to_image, voxel_coordinates)
+                          scale_intrinsics, soft_argmin_depth, upsample_to_image,
+                          voxel_coordinates)
 
 _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
 
@@ -31,6 +32,14 @@ def test_plane_depths_are_dpsnet_planes():
     d = plane_depths(8, 0.5, batch=2)
     assert d.shape == (2, 8) and torch.isinf(d[:, 0]).all()
     torch.testing.assert_close(d[0, 1:], 0.5 * 8 / torch.arange(1, 8, dtype=torch.float32))
+
+
+def test_scale_intrinsics_divides_focal_lengths_and_principal_point():
+    # An off-centre principal point: a sideways camera motion never exercises cx, cy.
+    K = torch.tensor([[[480.0, 0.0, 200.0], [0.0, 360.0, 100.0], [0.0, 0.0, 1.0]]])
+    expected = torch.tensor([[[120.0, 0.0, 50.0], [0.0, 90.0, 25.0], [0.0, 0.0, 1.0]]])
+    torch.testing.assert_close(scale_intrinsics(K, 4), expected)
+    assert K[0, 0, 2] == 200.0  # the input is not changed
 
 
 def test_voxel_coordinates_are_finite_and_projective():
@@ -96,6 +105,18 @@ def test_end_to_end_training_step_and_eval():
     with torch.no_grad():
         out = model(ref, src, K, T)
     assert torch.isfinite(out.depth).all() and out.normal is not None
+
+
+def test_a_source_view_given_twice_equals_it_given_once():
+    # The per-view costs and NNet features are averaged over the source views, not summed.
+    model = tiny_mvdnet(num_planes=8, ops="reference").eval()
+    ref, src, K, T = random_inputs(1, 1, 32, 32)
+    with torch.no_grad():
+        once = model(ref, src, K, T, return_probability=True)
+        twice = model(ref, src.repeat(1, 2, 1, 1, 1), K, T.repeat(1, 2, 1, 1),
+                      return_probability=True)
+    for name in ("depth_init", "depth", "normal", "probability"):
+        torch.testing.assert_close(getattr(twice, name), getattr(once, name), msg=name)
 
 
 def test_without_nnet_and_correlation_volume():
@@ -245,6 +266,20 @@ def test_consistency_module_starts_as_identity_on_any_size():
     d, n = module(depth, normal)
     torch.testing.assert_close(d, depth)
     torch.testing.assert_close(n, normal)
+
+
+def test_consistency_residual_moves_depth_by_max_depth_times_the_output():
+    # depth' = depth + max_depth * r_0, normal' = normalize(normal + r_1:4): with the output
+    # layer's weights zero, r is its bias at every pixel.
+    module = ConsistencyModule(max_depth=8.0, base=4, levels=2)
+    with torch.no_grad():
+        module.out.bias.copy_(torch.tensor([0.05, 0.1, -0.2, 0.3]))
+    depth = torch.rand(1, 1, 12, 20) + 1
+    normal = F.normalize(torch.randn(1, 3, 12, 20), dim=1)
+    d, n = module(depth, normal)
+    torch.testing.assert_close(d, depth + 8.0 * 0.05)
+    torch.testing.assert_close(n, F.normalize(normal + torch.tensor([0.1, -0.2, 0.3]).view(1, 3, 1, 1),
+                                              dim=1))
 
 
 def test_nas_model_stage2_refines_and_trains_only_the_consistency_module():
