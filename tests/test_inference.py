@@ -61,6 +61,17 @@ def test_compile_failure_falls_back_to_eager(batch, eager_depth):
     torch.testing.assert_close(runner(*batch).depth, eager_depth)  # eager for good
 
 
+@pytest.mark.parametrize("amp,dtype", [("bf16", torch.bfloat16), ("none", torch.float32)])
+def test_amp_sets_the_convolutions_dtype(batch, amp, dtype):
+    runner = FastInference(tiny_model(), amp=amp, channels_last=False, compile=False)
+    seen = []
+    for m in runner.model.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d)):
+            m.register_forward_hook(lambda module, args, out: seen.append(out.dtype))
+    runner(*batch)
+    assert seen and set(seen) == {dtype}
+
+
 def test_a_model_in_train_mode_is_evaluated_in_eval_mode(batch):
     # BatchNorm with running statistics unlike any batch's: train and eval mode differ.
     eager = randomise_batch_norms(tiny_model(seed=3)).eval()

@@ -68,6 +68,18 @@ def test_a_fronto_parallel_normal_counts_as_known():
     torch.testing.assert_close(terms["normal"], _huber(out.normal[known], normal_gt[known]))
 
 
+def test_the_sweep_range_includes_both_ends():
+    # mindepth <= Z_gt <= D * mindepth: ground truth exactly at either end counts.
+    out, depth_gt, normal_gt, K = _sample()
+    depth_gt.zero_()
+    depth_gt[:, :, :2] = 8.0   # D * mindepth
+    depth_gt[:, :, 5] = 0.5    # mindepth
+    terms = NASLoss(0.5, 16, ops="reference")(out, depth_gt, normal_gt, K)
+    known = depth_gt > 0
+    assert known.sum() == B * 3 * W
+    torch.testing.assert_close(terms["depth"], _huber(out.depth[known], depth_gt[known]))
+
+
 def test_perfect_prediction_has_zero_loss():
     _, depth_gt, normal_gt, K = _sample()
     out = MVDNetOutput(depth_init=depth_gt.clone(), depth=depth_gt.clone(), normal=normal_gt.clone())

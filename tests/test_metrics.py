@@ -69,6 +69,21 @@ def test_normal_metrics_by_hand():
     assert m["normal_pct_30"] == pytest.approx(50.0)
 
 
+def test_opposite_normals_are_180_degrees_apart():
+    pred = torch.tensor([[0.0, 1.0], [0.0, 0.0], [-1.0, -1.0]])
+    gt = torch.tensor([[0.0, -1.0], [0.0, 0.0], [1.0, -1.0]])
+    angles = normal_angles(pred, gt, torch.ones(2, dtype=torch.bool))
+    assert angles.tolist() == pytest.approx([180.0, 90.0])
+
+
+def test_angle_histogram_median_is_within_half_a_bin():
+    # The median is read as the centre of its 0.01-degree bin, so it is off by at most 0.005.
+    for angle in (10.0, 10.004, 10.009, 33.3391):
+        histogram = AngleHistogram()
+        histogram.add(torch.full((5,), angle))
+        assert abs(histogram.summary()["normal_median"] - angle) <= AngleHistogram.BIN / 2 + 1e-9
+
+
 def test_angle_histogram_pools_images():
     histogram = AngleHistogram()
     histogram.add(torch.tensor([10.0, 45.0]))

@@ -4,6 +4,8 @@ Sizes: H and W must be multiples of 4 (features at 1/4 resolution); NNet needs >
 ``test_fused_matches_reference`` runs the nassd_ext CPU kernels; everything else runs the
 pure-torch reference ops.
 """
+import copy
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -40,6 +42,17 @@ def test_scale_intrinsics_divides_focal_lengths_and_principal_point():
     expected = torch.tensor([[[120.0, 0.0, 50.0], [0.0, 90.0, 25.0], [0.0, 0.0, 1.0]]])
     torch.testing.assert_close(scale_intrinsics(K, 4), expected)
     assert K[0, 0, 2] == 200.0  # the input is not changed
+
+
+def test_voxel_coordinates_by_hand_with_unequal_focal_lengths():
+    # r = ((u - cx) / fx, (v - cy) / fy), w / w_max: each axis with its own focal length.
+    K = torch.tensor([[[40.0, 0.0, 5.0], [0.0, 20.0, 2.0], [0.0, 0.0, 1.0]]])
+    depths = torch.tensor([[float("inf"), 4.0, 2.0]])
+    c = voxel_coordinates(depths, K, 4, 6)
+    u, v = torch.arange(6.0), torch.arange(4.0)
+    torch.testing.assert_close(c[0, 0, 1], ((u - 5) / 40).expand(4, 6))
+    torch.testing.assert_close(c[0, 1, 1], ((v - 2) / 20).view(4, 1).expand(4, 6))
+    torch.testing.assert_close(c[0, 2, :, 0, 0], torch.tensor([0.0, 0.5, 1.0]))
 
 
 def test_voxel_coordinates_are_finite_and_projective():
@@ -117,6 +130,32 @@ def test_a_source_view_given_twice_equals_it_given_once():
                       return_probability=True)
     for name in ("depth_init", "depth", "normal", "probability"):
         torch.testing.assert_close(getattr(twice, name), getattr(once, name), msg=name)
+
+
+def test_the_order_of_the_source_views_does_not_matter():
+    # Each pose goes with its own image: permuting views and poses together changes nothing.
+    model = tiny_mvdnet(num_planes=8, ops="reference").eval()
+    ref, src, K, T = random_inputs(1, 2, 32, 32)
+    with torch.no_grad():
+        forward = model(ref, src, K, T)
+        backward = model(ref, src.flip(1), K, T.flip(1))
+    for name in ("depth_init", "depth", "normal"):
+        torch.testing.assert_close(getattr(backward, name), getattr(forward, name), msg=name)
+
+
+def test_depth_init_is_the_cost_before_context_aggregation():
+    # Z_1 is the soft-argmin of the aggregated cost, Z_2 that of the context stage's output.
+    model = tiny_mvdnet(num_planes=8, ops="reference").eval()
+    seen = []
+    model.context.register_forward_hook(lambda module, args, out: seen.append((args[0], out)))
+    ref, src, K, T = random_inputs(1, 2, 32, 32)
+    with torch.no_grad():
+        out = model(ref, src, K, T)
+    (cost, refined), = seen
+    depths = model.plane_depths(1)
+    torch.testing.assert_close(out.depth_init, soft_argmin_depth(cost, depths, 4, "reference")[0])
+    torch.testing.assert_close(out.depth, soft_argmin_depth(refined, depths, 4, "reference")[0])
+    assert not torch.allclose(out.depth_init, out.depth)
 
 
 def test_without_nnet_and_correlation_volume():
@@ -280,6 +319,41 @@ def test_consistency_residual_moves_depth_by_max_depth_times_the_output():
     torch.testing.assert_close(d, depth + 8.0 * 0.05)
     torch.testing.assert_close(n, F.normalize(normal + torch.tensor([0.1, -0.2, 0.3]).view(1, 3, 1, 1),
                                               dim=1))
+
+
+def _trained_consistency_module(levels=2):
+    # Random output weights, so the residual depends on the input (an untrained one is zero).
+    torch.manual_seed(0)
+    module = ConsistencyModule(max_depth=8.0, base=4, levels=levels)
+    torch.nn.init.normal_(module.out.weight, std=0.1)
+    return module
+
+
+def test_consistency_module_sees_depth_relative_to_max_depth():
+    # It reads depth / max_depth and adds max_depth * r_0: scaling the depth and max_depth
+    # together scales the refined depth and leaves the normal.
+    module = _trained_consistency_module()
+    scaled = copy.deepcopy(module)
+    scaled.max_depth = 20.0
+    depth = 6 * torch.rand(1, 1, 12, 20) + 1
+    normal = F.normalize(torch.randn(1, 3, 12, 20), dim=1)
+    d, n = module(depth, normal)
+    d_scaled, n_scaled = scaled(2.5 * depth, normal)
+    torch.testing.assert_close(d_scaled, 2.5 * d)
+    torch.testing.assert_close(n_scaled, n)
+
+
+def test_consistency_module_pads_by_replicating_the_last_row_and_column():
+    # 13x22 with 3 levels is padded to 16x24 (replicate) and cropped back.
+    module = _trained_consistency_module(levels=3)
+    depth = 6 * torch.rand(1, 1, 13, 22) + 1
+    normal = F.normalize(torch.randn(1, 3, 13, 22), dim=1)
+    d, n = module(depth, normal)
+    pad = (0, 2, 0, 3)
+    d_padded, n_padded = module(F.pad(depth, pad, mode="replicate"),
+                                F.pad(normal, pad, mode="replicate"))
+    torch.testing.assert_close(d, d_padded[..., :13, :22])
+    torch.testing.assert_close(n, n_padded[..., :13, :22])
 
 
 def test_nas_model_stage2_refines_and_trains_only_the_consistency_module():

@@ -119,7 +119,7 @@ def run_tests(tests: list[str], timeout: float) -> tuple[str, int | None, str, f
         return "timeout", None, f"over {timeout:.0f} s", time.perf_counter() - start
     seconds = time.perf_counter() - start
     out = proc.stdout + proc.stderr
-    failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", out, re.M)
+    failed = re.findall(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", out, re.M)
     lines = [line for line in out.strip().splitlines() if line.strip()]
     detail = failed[0] if failed else (lines[-1] if lines else "")
     outcome = {0: "passed", 1: "failed"}.get(proc.returncode, "error")
@@ -270,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.list}: {len(mutants)} mutants ({counts}), every snippet found once")
         return 0
 
+    commit = git_commit()  # before anything is planted
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         if not args.skip_baseline:
@@ -299,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: stopped ({error}); every planted file was reverted", file=sys.stderr)
         return 2
 
-    facts = {"commit": git_commit(),
+    facts = {"commit": commit,
              "command": "python tools/mutation_run.py " + " ".join(argv if argv is not None
                                                                    else sys.argv[1:]),
              "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ"),
