@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     commit = git_commit()  # before anything is planted
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    previous_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         if not args.skip_baseline:
             tests = sorted({t for m in selected for t in m["tests"]})
@@ -299,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ListError, _Terminated, KeyboardInterrupt) as error:
         print(f"error: stopped ({error}); every planted file was reverted", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
 
     facts = {"commit": commit,
              "command": "python tools/mutation_run.py " + " ".join(argv if argv is not None
