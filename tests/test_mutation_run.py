@@ -56,7 +56,12 @@ def test_plants_runs_reverts_and_scores(project):
                                     "equivalent": "addition commutes"}]
     summary = result["summary"]["python"]
     assert summary["kill_rate"] == 0.5 and summary["kill_rate_without_equivalent"] == 1.0
-    assert result["facts"]["machine"].endswith("CPU")
+    assert result["facts"]["machine"].endswith("CPU") and result["not_run"] == []
+    # A run of one mutant keeps the other's row and lists nothing as not run.
+    assert mutation_run.main(["--list", "mutants.toml", "--out", "out.json",
+                              "--only", "add-minus"]) == 0
+    result = json.loads((project / "out.json").read_text())
+    assert [r["id"] for r in result["rows"]] == ["add-minus", "add-swapped"]
 
 
 def test_a_snippet_not_found_stops_before_anything_changes(project, capsys):

@@ -224,8 +224,9 @@ def write_results(out_path: Path, new_rows: list[dict], mutants: list[dict], fac
             r.pop("equivalent", None)
     survivors = [{"id": r["id"], "file": r["file"], "bug": r["bug"],
                   "equivalent": r.get("equivalent")} for r in rows if r["status"] == "survived"]
+    not_run = [i for i in listed if i not in by_id]
     result = {"facts": facts, "summary": summarise(rows, mutants), "survivors": survivors,
-              "rows": rows}
+              "not_run": not_run, "rows": rows}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(out_path.suffix + ".tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
