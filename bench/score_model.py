@@ -3,7 +3,7 @@ of each data set, at one size; one JSON file with the card, torch, the model's c
 and the metrics per data set and region of both.
 
     PYTHONPATH=.:python python bench/score_model.py models/nassd_synthetic_bf16.pt \
-        --data synthetic=data/photo --data demon=../shared/data/demon_samples --size 240x320 \
+        --data synthetic=data/photo --data demon=data/demon_samples --size 240x320 \
         --json bench/results/cpu-model.json
 
 The untrained model is ``nassd.training.loop.build_model(config)``: its weights follow from the

@@ -277,7 +277,7 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     prepare = sub.add_parser("prepare", help="copy the DeMoN samples and photos to .device_data")
     prepare.add_argument("--demon", type=Path,
-                         default=REPO.parent / "shared" / "data" / "demon_samples")
+                         default=REPO / "data" / "demon_samples")
     for name in ("next", "report"):
         command = sub.add_parser(name)
         command.add_argument("--card", default="h100",

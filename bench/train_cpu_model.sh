@@ -17,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:?usage: train_cpu_model.sh WORK [SECONDS]}
 BUDGET=${2:-5700}
-DEMON=${NASSD_SAMPLE_DATA:-../shared/data/demon_samples}
+DEMON=${NASSD_SAMPLE_DATA:-data/demon_samples}
 COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
 PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"

@@ -1,6 +1,5 @@
 """COLMAP models: pycolmap-written models read back to the poses and intrinsics they were made
 from, the conversion lines up real images like the DeMoN poses, and bad models are named."""
-from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -9,6 +8,7 @@ import torch
 
 from colmap_helpers import write_colmap_model
 from data_helpers import mean_abs_error, warp_to_reference
+from sample_data import MVS_SCENE, SUN3D_SCENE
 from nassd.mvs.colmap import (colmap_intrinsics, depth_range, read_colmap_model,
                               resample_to_intrinsics, undistort_model, world_to_camera)
 from nassd.data.demon import read_scene
@@ -17,8 +17,7 @@ from nassd.data.io import write_rgb
 from nassd.data.sample import load_image
 from nassd.data.synthetic.cameras import look_at, random_rotation
 
-SAMPLES = Path("/work/shared/data/demon_samples")
-SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"]
+SCENES = [MVS_SCENE, SUN3D_SCENE]
 
 
 def random_model(rng, count=4, size=(37, 53)):
@@ -92,8 +91,6 @@ def test_qvec_is_w_x_y_z_and_principal_point_moves_by_half_a_pixel(tmp_path, fre
 
 @pytest.mark.parametrize("scene_dir", SCENES, ids=lambda p: p.name)
 def test_converted_poses_line_up_real_images_as_the_demon_poses_do(tmp_path, scene_dir):
-    if not scene_dir.is_dir():
-        pytest.skip("demon_samples not available")
     scene = read_scene(scene_dir)
     depth0 = torch.from_numpy(np.load(scene_dir / "0000.npy")).float()[None]
     height, width = depth0.shape[-2:]

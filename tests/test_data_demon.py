@@ -1,25 +1,22 @@
 import shutil
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from data_helpers import angle_degrees, mean_abs_error, warp_to_reference
+from sample_data import MVS_SCENE, SUN3D_SCENE
 from nassd.data.demon import DemonDataset
 from nassd.data.geometry import backproject
 from nassd.data.normal_files import nas_normal_path, write_nas_normal
 from nassd.data.synthetic.dataset import write_synthetic_dataset
 
-SAMPLES = Path("/work/shared/data/demon_samples")
-SCENES = [SAMPLES / "mvs_test_00000", SAMPLES / "sun3d_train_0.1m_to_0.2m_00000"]
+SCENES = [MVS_SCENE, SUN3D_SCENE]
 
 
 @pytest.fixture(scope="module")
 def real():
-    if not all(s.is_dir() for s in SCENES):
-        pytest.skip("demon_samples not available")
     return DemonDataset(SCENES)
 
 

@@ -6,7 +6,6 @@ gradcheck; opcheck and torch.compile; edge cases; argument errors; and the geome
 DeMoN frames.
 """
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from nassd_ext import reference
 
 from conftest import HAS_CUDA, TOL, noncontiguous
 from data_helpers import mean_abs_error, warp_to_reference
+from sample_data import DEMON_SAMPLES, demon_scenes
 
 MODES = [("concat", 1), ("warp", 1), ("correlation", 1), ("correlation", 2), ("correlation", 4)]
 MODE_IDS = ["concat", "warp", "corr1", "corr2", "corr4"]
@@ -329,9 +329,7 @@ def test_mismatched_devices_raise():
 
 
 # --- geometry on real data ------------------------------------------------------------------------
-REPO = Path(__file__).resolve().parents[1]
-SAMPLES = Path(os.environ.get("NASSD_SAMPLE_DATA", REPO / ".." / "shared" / "data" / "demon_samples"))
-SCENES = sorted(p.name for p in SAMPLES.glob("*") if (p / "poses.txt").is_file()) if SAMPLES.is_dir() else []
+SCENES = [p.name for p in demon_scenes()]
 
 
 def _load_scene(scene: Path):
@@ -347,10 +345,9 @@ def _load_scene(scene: Path):
             to(K).float(), to(src_T_ref).float())
 
 
-@pytest.mark.skipif(not SCENES, reason=f"no DeMoN samples at {SAMPLES} (set NASSD_SAMPLE_DATA)")
-@pytest.mark.parametrize("scene", SCENES or ["none"])
+@pytest.mark.parametrize("scene", SCENES)
 def test_warp_on_real_frames(device, scene):
-    image0, image1, depth, K, src_T_ref = _load_scene(SAMPLES / scene)
+    image0, image1, depth, K, src_T_ref = _load_scene(DEMON_SAMPLES / scene)
     H, W = depth.shape
     valid_depth = torch.isfinite(depth) & (depth > 0)
     gt = torch.where(valid_depth, depth, torch.full_like(depth, math.inf))

@@ -3,13 +3,13 @@ on photographic synthetic scenes rendered here and on the real DeMoN samples.
 
 Skipped while no shipped model file exists; the DeMoN cases also while no samples are found.
 """
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cli_helpers import run_cli
+from sample_data import demon_scenes
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.data import DemonDataset
 from nassd.data.synthetic.dataset import write_synthetic_dataset
@@ -20,20 +20,11 @@ from nassd.training.loop import build_model
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "nassd_synthetic_bf16.pt"
-# NASSD_SAMPLE_DATA names the DeMoN samples; else the checkout's sibling shared/ folder.
-SAMPLES_SET = "NASSD_SAMPLE_DATA" in os.environ
-SAMPLES = Path(os.environ.get("NASSD_SAMPLE_DATA", REPO / ".." / "shared" / "data" / "demon_samples"))
 pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped model at {SHIPPED}")
 
 
 def sample_scenes() -> list[Path]:
-    scenes = sorted(p for p in SAMPLES.iterdir() if (p / "cam.txt").is_file()) \
-        if SAMPLES.is_dir() else []
-    if not scenes and SAMPLES_SET:
-        pytest.fail(f"NASSD_SAMPLE_DATA={SAMPLES}: no DeMoN scene folders (with cam.txt) there")
-    if not scenes:
-        pytest.skip(f"no DeMoN samples at {SAMPLES} (set NASSD_SAMPLE_DATA)")
-    return scenes
+    return demon_scenes()
 
 
 def abs_rel_trained_and_untrained(dataset) -> tuple[float, float]:
@@ -81,3 +72,28 @@ def test_infer_defaults_to_the_shipped_model(tmp_path, capsys):
                    "--out-dir", tmp_path / "b") == 0
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "depth.npy"),
                                   np.load(tmp_path / "b" / "depth.npy"))
+
+
+def test_without_a_checkpoint_infer_and_viz_run_the_shipped_model_at_its_size(tmp_path):
+    # The DeMoN samples are 480x640; the shipped model was trained at 240x320.
+    assert run_cli("infer", "--scene", sample_scenes()[0], "--device", "cpu",
+                   "--out-dir", tmp_path / "infer") == 0
+    assert np.load(tmp_path / "infer" / "depth.npy").shape == (240, 320)
+    assert run_cli("viz", "--device", "cpu", "--pixel", "160,120",
+                   "--out-dir", tmp_path / "viz") == 0
+    assert (tmp_path / "viz" / "overview.png").stat().st_size > 0
+
+
+def test_reconstruct_runs_the_shipped_model_at_its_size_unless_told(tmp_path, monkeypatch):
+    import nassd.commands.reconstruct as command
+
+    sizes = []
+    monkeypatch.setattr(command, "check_images", lambda images: None)
+    monkeypatch.setattr(command, "reconstruct",
+                        lambda *args, max_size, **kwargs: sizes.append(max_size))
+    assert run_cli("reconstruct", tmp_path, tmp_path / "out", "--device", "cpu") == 0
+    assert run_cli("reconstruct", tmp_path, tmp_path / "out", "--device", "cpu",
+                   "--max-size", 480) == 0
+    assert run_cli("reconstruct", tmp_path, tmp_path / "out", "--device", "cpu",
+                   "--checkpoint", SHIPPED) == 0
+    assert sizes == [320, 480, 640]
