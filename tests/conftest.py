@@ -2,11 +2,19 @@
 
 CPU tests always run; CUDA parameters are skipped without a GPU and run on one. A missing
 extension is an error, not a skip: the tests exist to check the kernels.
+
+The CPU threads follow the command line's policy (nassd.runtime.threads): OpenMP's waiting
+threads sleep instead of spinning (set before torch is loaded), so that the suite does not
+collapse on a busy machine; an OMP_WAIT_POLICY or GOMP_SPINCOUNT of the caller's is kept.
 """
 import os
 
-import pytest
-import torch
+from nassd.runtime.threads import configure_environment
+
+configure_environment()
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 HAS_CUDA = torch.cuda.is_available()
 cuda = pytest.mark.skipif(not HAS_CUDA, reason="needs a CUDA device")
@@ -22,6 +30,20 @@ TOL = {
     torch.float16: dict(atol=2e-2, rtol=1e-2),
     torch.bfloat16: dict(atol=1e-1, rtol=5e-2),
 }
+
+
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true",
+                     help="also run the tests marked slow (the README's commands: minutes)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--slow"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with pytest --slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(params=DEVICES)

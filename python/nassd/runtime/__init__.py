@@ -1,4 +1,5 @@
-"""The ground floor: devices and processes, precision, atomic files, progress and run logs.
+"""The ground floor: devices and processes, CPU threads, precision, atomic files, progress and
+run logs.
 
 Nothing here knows about models or data; every other part of nassd may use it.
 """
