@@ -114,6 +114,10 @@ def test_viz_draws_the_diagnostics(trained, tmp_path):
 
 
 def test_demo_with_a_tiny_budget(tmp_path, capsys):
+    # An earlier demo's run is kept: this one trains into run_2.
+    earlier = tmp_path / "run" / "checkpoints" / "step_00000007.pt"
+    earlier.parent.mkdir(parents=True)
+    earlier.write_bytes(b"an earlier run")
     # A budget that never binds: the 2 steps are the limit, however busy the machine.
     assert run_cli("demo", "--out-dir", tmp_path, "--steps", 2, "--scenes", 4, "--size",
                    "32x48", "--ops", "reference", "--no-progress", "--pictures", 1,
@@ -122,6 +126,9 @@ def test_demo_with_a_tiny_budget(tmp_path, capsys):
     assert "synthetic untrained" in out and "synthetic trained" in out
     report = json.loads((tmp_path / "metrics.json").read_text())
     assert report["steps"] == 2
+    assert earlier.read_bytes() == b"an earlier run"
+    assert report["checkpoint"].startswith(str(tmp_path / "run_2" / "checkpoints"))
+    assert f"this one trains into {tmp_path / 'run_2'}" in out
     assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])
     assert (tmp_path / "pictures" / "synthetic_000.png").is_file()
     assert (tmp_path / "viz" / "overview.png").is_file()
@@ -190,3 +197,23 @@ def test_infer_refuses_a_checkpoint_with_nan_weights(trained, tmp_path, capsys):
                    "--ops", "reference", "--out-dir", tmp_path / "out") == 1
     assert f"holds non-finite weights ({name})" in capsys.readouterr().err
     assert not (tmp_path / "out" / "depth.npy").exists()
+
+
+def test_a_bad_size_names_the_argument_and_the_form_expected(capsys):
+    with pytest.raises(SystemExit):
+        run_cli("infer", "--size", "96by128")
+    err = capsys.readouterr().err
+    assert "argument --size: expected a size HxW such as 96x128, got '96by128'" in err
+    assert "invalid parse_size value" not in err
+
+
+def test_help_shows_defaults_and_the_amp_line(capsys):
+    with pytest.raises(SystemExit):
+        run_cli("evaluate", "--help")
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--amp {none,bf16,fp16} autocast precision" in text and "(default eval)" in text
+    with pytest.raises(SystemExit):
+        run_cli("train", "--help")
+    text = " ".join(capsys.readouterr().out.split())
+    assert "samples per process and micro-batch (default 4)" in text
+    assert "--preset {cpu}" in text

@@ -98,9 +98,13 @@ def test_infer_and_demo_run_an_exported_model(data_dir, tmp_path):
     assert run_cli("infer", "--checkpoint", exported, "--scene", data_dir / "scene_00002",
                    "--ops", "reference", "--device", "cpu", "--out-dir", tmp_path / "infer") == 0
     assert (tmp_path / "infer" / "depth.npy").is_file()
+    earlier = tmp_path / "demo" / "run" / "checkpoints" / "best.pt"  # an earlier demo's run
+    earlier.parent.mkdir(parents=True)
+    earlier.write_bytes(b"kept")
     assert run_cli("demo", "--pretrained", exported, "--out-dir", tmp_path / "demo", "--scenes", 4,
                    "--size", "32x48", "--textures", "solid", "--ops", "reference",
                    "--device", "cpu", "--no-progress", "--pictures", 1) == 0
     report = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert report["pretrained"] and report["steps"] == 0
+    assert earlier.read_bytes() == b"kept"
     assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])

@@ -21,7 +21,7 @@ focal length, so the crop size is not the image size) and on photographic scenes
 from __future__ import annotations
 
 import json
-import shutil
+import math
 import time
 from pathlib import Path
 from typing import Optional
@@ -33,7 +33,7 @@ from nassd.data.synthetic import write_synthetic_dataset
 from nassd.evaluation.evaluator import (EvalReport, evaluate_model, format_table, picture_writer,
                                         write_report)
 from nassd.models.inference import run_model, to_device
-from nassd.pictures.figures import save_figure, summary_figure
+from nassd.pictures.figures import prediction_figure, save_figure, summary_figure
 from nassd.pictures.inside import draw_all
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
@@ -45,6 +45,11 @@ DEMO_MODEL = {"model.num_planes": 32, "model.mindepth": 0.5, "model.feature_chan
               "model.feature_base": 8, "model.feature_blocks": [1, 1, 1, 1],
               "model.volume_channels": 8, "model.context_widths": [16] * 6,
               "model.nnet_channels": 8, "model.nnet_widths": [16] * 6}
+EVAL_BATCH = 4  # images per forward pass when scoring
+# Figures drawn after training besides the per-image pictures: the five of viz/ (overview,
+# probability offsets and row, distributions, NNet slices) and the summary, which costs about
+# two prediction figures (measured: bench/RESULTS.md, "CPU threads").
+AFTER_TRAINING_FIGURES = 5 + 2
 # Metrics printed for the untrained and the trained model.
 SHOWN = ("abs_rel", "abs_diff", "rmse", "delta_1_25", "normal_mean", "normal_pct_30")
 
@@ -56,6 +61,34 @@ def demo_config(data_dir: Path, out_dir: Path, steps: int, seed: int, device: st
         "data.num_sources": 2, "data.batch_size": 2, "data.jitter": False, "optim.lr": 1e-3,
         "steps": steps, "seed": seed, "device": device, "ops": ops, "out_dir": str(out_dir),
         "log_every": 5, "ckpt_every": max(steps, 1), "keep_last": 1, "time_budget": time_budget})
+
+
+def new_run_dir(out_dir: Path) -> Path:
+    """``out_dir/run``, or ``run_2``, ``run_3``, ... when earlier demos' runs are there: an
+    earlier run (its checkpoints) is never overwritten or deleted."""
+    run_dir, number = out_dir / "run", 1
+    while run_dir.exists():
+        number += 1
+        run_dir = out_dir / f"run_{number}"
+    if number > 1:
+        print(f"earlier runs kept in {out_dir}; this one trains into {run_dir}")
+    return run_dir
+
+
+def after_training_seconds(eval_seconds: float, eval_batches: int, figure_seconds: float,
+                           figures: int, build_seconds: float) -> float:
+    """The time to keep for what follows the training loop, from costs measured before it.
+
+    Scoring the trained model costs what scoring the untrained one did; each figure what the
+    measured one did. The loop stops at the first step that ends past its budget, and the first
+    step is slower than the rest (allocations, kernel choices): two steps are kept for them. A
+    training step, batch 2 forward and backward (about 3 forwards), costs about 1.5 evaluation
+    batches of 4 images. Building the model again (for training, and for loading the
+    checkpoint) and the training data costs about three builds. 10% over that, for the noise of
+    a busy machine.
+    """
+    step = 1.5 * eval_seconds / max(eval_batches, 1)
+    return 1.1 * (eval_seconds + figures * figure_seconds + 2 * step + 3 * build_seconds)
 
 
 def make_data(data_dir: Path, scenes: int, size: tuple[int, int], seed: int,
@@ -97,6 +130,10 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     checkpoint or exported model.
     """
     start = time.perf_counter()
+
+    def say(what: str) -> None:  # a sign of life between the bars: what is being done, when
+        print(f"[{time.perf_counter() - start:4.0f} s] {what}", flush=True)
+
     device_name = device
     if pretrained is not None:
         pretrained_path = checkpoint_or_shipped(
@@ -110,11 +147,10 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
         size, textures = size or (64, 96), textures or "solid"
     data_dir = out_dir / "data"
     make_data(data_dir, scenes, size, seed, textures)
-    print(f"synthetic scenes in {data_dir} ({time.perf_counter() - start:.0f} s)")
-    shutil.rmtree(out_dir / "run", ignore_errors=True)  # the demo's own run of last time
+    say(f"synthetic scenes in {data_dir}")
     if pretrained is None:
-        config = demo_config(data_dir, out_dir / "run", steps, seed, device_name,
-                             ops, None)
+        run_dir = new_run_dir(out_dir)
+        config = demo_config(data_dir, run_dir, steps, seed, device_name, ops, None)
     device = choose_device(device_name)
     mindepth = config.model.mindepth
     depth_range = (mindepth, mindepth * config.model.num_planes)
@@ -131,33 +167,52 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
                                        figure_format) if draw else None)
             reports[name] = evaluate_model(model, dataset, device, depth_range, progress=progress,
                                            desc=f"{label} {name}", on_prediction=callback,
-                                           batch_size=4)
+                                           batch_size=EVAL_BATCH)
         return reports
 
+    say("building the model")
+    build_start = time.perf_counter()
     untrained_model = build_model(config, device).to(device)
+    build_seconds = time.perf_counter() - build_start
     shown = datasets["synthetic"][0]  # the summary figure's image
     shown_batch = to_device({k: v[None] for k, v in shown.items()
                              if isinstance(v, torch.Tensor)}, device)
     before = run_model(untrained_model.eval(), shown_batch)
+    say("scoring the untrained model")
     eval_start = time.perf_counter()
     untrained = evaluate_all(untrained_model, "untrained", draw=False)
     eval_seconds = time.perf_counter() - eval_start
     if pretrained is None:
-        # Keep time for the second evaluation (with pictures) and for loading the checkpoint.
-        budget = budget_seconds - (time.perf_counter() - start) - 1.5 * eval_seconds - 5
+        # One figure's cost, measured on the untrained model's prediction of the summary's
+        # image (kept: pictures/<name>_untrained.png), prices the figures drawn after training.
+        figure_start = time.perf_counter()
+        save_figure(prediction_figure(shown, before), out_dir / "pictures" / "synthetic_untrained",
+                    figure_format)
+        figure_seconds = time.perf_counter() - figure_start
+        figures = sum(min(pictures, len(d)) for d in datasets.values()) + AFTER_TRAINING_FIGURES
+        batches = sum(math.ceil(len(d) / EVAL_BATCH) for d in datasets.values())
+        reserve = after_training_seconds(eval_seconds, batches, figure_seconds, figures,
+                                         build_seconds)
+        budget = budget_seconds - (time.perf_counter() - start) - reserve
         if budget <= 0:
-            raise ValueError(f"--budget-seconds {budget_seconds:g} leaves no time to train "
-                             f"(evaluation alone takes {eval_seconds:.0f} s)")
-        print(f"training for up to {budget:.0f} s")
+            raise ValueError(
+                f"--budget-seconds {budget_seconds:g} leaves no time to train: scoring, "
+                f"{figures} figures and the rest take about {reserve:.0f} s on this machine "
+                f"now; give more, or fewer --pictures")
+        say(f"training for up to {budget:.0f} s")
         result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
+        say(f"trained {result.step} steps")
         checkpoint, steps = result.checkpoint, result.step
         model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=ops,
                                          path=checkpoint)
     else:
         checkpoint, steps = pretrained_path, int(pretrained_ckpt["step"])
         model, _ = model_from_checkpoint(pretrained_ckpt, ops=ops, path=checkpoint)
+    say("scoring the trained model, drawing its pictures")
     trained = evaluate_all(model.to(device), "trained", draw=True)
+    say("drawing the diagnostics (viz/)")
     draw_all(model, shown, out_dir / "viz", device, ops, fmt=figure_format)
+    say("drawing the summary")
     summary = save_figure(summary_figure(
         shown, before, run_model(model, shown_batch),
         {f"{name} {state}": reports[name].summary.get("all", {})
@@ -183,7 +238,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     rows = {f"{name}/trained": trained[name].rows for name in trained}
     facts = {"steps": steps, "seconds": time.perf_counter() - start, "improved": verdicts,
              "checkpoint": str(checkpoint), "pretrained": pretrained is not None,
-             "device": str(device)}
+             "device": str(device), "threads": torch.get_num_threads()}
     json_path, _ = write_report(out_dir, summaries, rows, facts)
     print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
           f"{out_dir / 'pictures'}; checkpoint: {checkpoint}")
