@@ -36,6 +36,21 @@ def test_manager_keeps_last_and_best(tmp_path):
     assert load_checkpoint(tmp_path / "best.pt")["step"] == 2
 
 
+def test_best_exists_from_the_first_checkpoint_on_with_or_without_a_metric(tmp_path):
+    # A run stopped before its first metric (an error's last-step save, all steps skipped)
+    # still leaves the best.pt that the README's next commands name.
+    manager = CheckpointManager(tmp_path, keep_last=5)
+    manager.save(_state(1), 1, None)
+    assert load_checkpoint(tmp_path / "best.pt")["step"] == 1
+    manager.save(_state(2), 2, None)            # no metric yet: the newest
+    assert load_checkpoint(tmp_path / "best.pt")["step"] == 2
+    manager.save(_state(3), 3, 0.5)             # the first metric wins over none
+    manager.save(_state(4), 4, None)            # and a later checkpoint without one keeps it
+    assert load_checkpoint(tmp_path / "best.pt")["step"] == 3
+    CheckpointManager(tmp_path, keep_last=5).save(_state(5), 5, None)
+    assert load_checkpoint(tmp_path / "best.pt")["step"] == 3
+
+
 def test_atomic_write_leaves_old_file_when_a_write_fails(tmp_path):
     path = tmp_path / "ckpt.pt"
     save_atomic(_checkpoint(1), path)

@@ -25,3 +25,21 @@ def test_unbudgeted_bar_counts_steps():
     bar.bar.refresh()
     bar.close()
     assert "5/50" in out.getvalue().split("\r")[-1]
+
+
+def test_the_bar_names_the_first_step_and_its_rate_counts_the_steps_after_it(monkeypatch):
+    # A first step of 400 s, then steps of 2 s: the rate is 0.5 step/s, not 4/406.
+    now = [0.0]
+    monkeypatch.setattr("nassd.runtime.progress.time.perf_counter", lambda: now[0])
+    monkeypatch.setattr("tqdm.std.time", lambda: now[0])
+    out = io.StringIO()
+    bar = TrainProgress(100, 0, None, enabled=True, file=out)
+    assert "train (first step)" in out.getvalue()
+    for step, seconds in ((1, 400.0), (2, 2.0), (3, 2.0), (4, 2.0)):
+        now[0] += seconds
+        bar.update(step, loss="1.0")
+    bar.bar.refresh()
+    bar.close()
+    last = out.getvalue().split("\r")[-1]
+    assert last.startswith("train:") and "4/100" in last and "first step=400 s" in last
+    assert "0.50step/s" in last or "2.00s/step" in last, last

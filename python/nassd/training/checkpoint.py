@@ -148,7 +148,9 @@ def restore_rng_state(state: dict) -> None:
 
 class CheckpointManager:
     """Writes ``step_NNNNNNNN.pt`` files into a folder, keeping the last ``keep_last`` of them,
-    and ``best.pt``, the checkpoint with the lowest ``metric`` so far."""
+    and ``best.pt``, the checkpoint with the lowest ``metric`` so far — until a checkpoint with a
+    metric is saved, the newest one, so that any run that saved a checkpoint has the ``best.pt``
+    that the next commands (stage 2, evaluate, viz) name."""
 
     def __init__(self, directory: str | Path, keep_last: int = 3):
         self.directory = Path(directory)
@@ -167,8 +169,8 @@ class CheckpointManager:
     def save(self, state: dict, step: int, metric: Optional[float] = None) -> Path:
         state = {"step": step, "metric": metric, **state}
         path = save_checkpoint(state, self.directory / f"step_{step:08d}.pt")
-        if metric is not None and metric < self.best_metric:
-            self.best_metric = metric
+        if self.best_metric == float("inf") or (metric is not None and metric < self.best_metric):
+            self.best_metric = float("inf") if metric is None else metric
             save_checkpoint(state, self.directory / "best.pt")
         for old in step_checkpoints(self.directory)[:-self.keep_last]:
             old.unlink(missing_ok=True)

@@ -207,6 +207,9 @@ class _Trainer:
 
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = config.cudnn_benchmark_on(self.device)
+        if context.is_main:  # a sign of life: on a CPU a full-width model's first step takes minutes
+            print(f"building the model (stage {config.model.stage}, "
+                  f"{config.model.num_planes} planes) on {self.device}", flush=True)
         self.model = build_model(config, self.device, self._checkpointing()).to(self.device)
         if config.model.stage == 2 and ckpt is None:
             if not config.init_from:
@@ -339,6 +342,9 @@ class _Trainer:
             logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
         bar = TrainProgress(config.steps, self.start_step, config.time_budget,
                             main and self.progress)
+        if main:
+            budget = (f" or {config.time_budget:g} s" if config.time_budget is not None else "")
+            print(f"training steps {self.start_step + 1} to {config.steps}{budget}", flush=True)
         batches = iter(self.loader)
         started = time.perf_counter()
         interval: list[float] = []
