@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options
+from nassd.commands.options import add_run_options, size_argument
 from nassd.data.synthetic import TEXTURE_STYLES
 from nassd.pictures.figures import add_format_option
-from nassd.training.config import parse_size
 from nassd.training.demo import demo
 
 
@@ -25,7 +24,7 @@ def add_demo_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=100000,
                         help="most training steps (the budget usually stops it first)")
     parser.add_argument("--scenes", type=int, default=24, help="synthetic scenes (25%% test)")
-    parser.add_argument("--size", type=parse_size,
+    parser.add_argument("--size", type=size_argument,
                         help="image size HxW, multiples of 4 (default 64x96; with --pretrained "
                              "240x320)")
     parser.add_argument("--textures", choices=TEXTURE_STYLES,

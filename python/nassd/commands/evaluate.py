@@ -8,11 +8,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options
+from nassd.commands.options import add_run_options, size_argument
 from nassd.evaluation.evaluator import (depth_protocol, evaluate_model, flatten, format_report,
                                         picture_writer, write_report)
 from nassd.pictures.figures import add_format_option
-from nassd.training.config import parse_size
 
 
 def parse_data_option(text: str) -> tuple[str, str]:
@@ -41,7 +40,7 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--split", default="test", help="scene list / subset (default test)")
     parser.add_argument("--num-sources", type=int,
                         help="source views per sample (default: all other frames of a scene)")
-    parser.add_argument("--size", type=parse_size,
+    parser.add_argument("--size", type=size_argument,
                         help="resize inputs to HxW (multiples of 4) and score the resized grid "
                              "(default: native resolution, padded to multiples of 4)")
     parser.add_argument("--max-depth", type=float, nargs="?", const=10.0, metavar="METRES",

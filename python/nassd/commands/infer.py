@@ -18,17 +18,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options
+from nassd.commands.options import add_run_options, size_argument
 from nassd.data.datasets import network_size, resize_sample
 from nassd.data.user_scene import sample_from_files, sample_from_scene
 from nassd.models.inference import (FastInference, fast_inference, format_stage_times,
                                     run_model, to_device)
+from nassd.mvs.colmap import fit_size
 from nassd.mvs.view_outputs import write_outputs
 from nassd.pictures.figures import add_format_option
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-from nassd.training.config import parse_size
-from nassd.training.shipped import checkpoint_or_shipped
+from nassd.training.shipped import SHIPPED_MODEL_SIZE, checkpoint_or_shipped
 
 
 def add_infer_parser(subparsers) -> argparse.ArgumentParser:
@@ -48,8 +48,10 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--ref-frame", type=int, default=0, help="reference frame of --scene")
     parser.add_argument("--src-frames", type=int, nargs="+", help="source frames of --scene "
                         "(default: all the others)")
-    parser.add_argument("--size", type=parse_size, help="resize the inputs to HxW "
-                        "(default: the image size rounded down to multiples of 4)")
+    parser.add_argument("--size", type=size_argument, help="resize the inputs to HxW "
+                        "(default: with --checkpoint the image size rounded down to multiples "
+                        "of 4; with the shipped model, its longest side at 320, the size it "
+                        "was trained at)")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="leave points under this confidence out of points.ply")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_infer"), help="output folder")
@@ -70,8 +72,11 @@ def run_infer(args: argparse.Namespace) -> int:
             raise ValueError(f"give --scene DIR, or all of --ref, --src, --K and --poses "
                              f"(missing {', '.join(missing)})")
         sample = sample_from_files(args.ref, args.src, args.K, args.poses)
-    sample = resize_sample(sample, network_size(*sample["ref_image"].shape[-2:],
-                                                max_size=args.size))
+    height, width = sample["ref_image"].shape[-2:]
+    size = args.size
+    if size is None and args.checkpoint is None:
+        size = fit_size(height, width, max(SHIPPED_MODEL_SIZE))
+    sample = resize_sample(sample, network_size(height, width, max_size=size))
     device = choose_device(args.device)
     model, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
                                           path=checkpoint)

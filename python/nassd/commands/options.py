@@ -1,17 +1,33 @@
-"""The options every command that runs a model shares: where, with which ops, in which precision."""
+"""What the commands share: the options of running a model (where, with which ops, in which
+precision) and the size argument."""
 from __future__ import annotations
 
 import argparse
+
+from nassd.training.config import parse_size
+
+
+def size_argument(text: str) -> tuple[int, int]:
+    """``parse_size`` as an argparse type: its message, not "invalid parse_size value"."""
+    try:
+        return parse_size(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def add_run_options(parser: argparse.ArgumentParser, *, amp: bool = True,
                     fast: bool = False) -> None:
     """``--device`` and ``--ops``; ``--amp`` unless ``amp=False``; ``--fast`` if ``fast``."""
-    parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda, ...")
+    parser.add_argument("--device", default="auto",
+                        help="auto (a GPU if there is one, else the CPU; default), cpu, cuda, "
+                             "cuda:1, ...")
     parser.add_argument("--ops", choices=("fused", "reference"), default="fused",
                         help="nassd_ext kernels (default) or the pure-torch references")
     if amp:
-        parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none")
+        parser.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none",
+                            help="autocast precision of the network: bf16 (GPUs since "
+                                 "Ampere, recent CPUs) or fp16 (GPUs) halve its memory; "
+                                 "none: float32 (default)")
     if fast:
         parser.add_argument("--fast", action="store_true",
                             help="on a GPU: bf16, channels-last convolutions and torch.compile "

@@ -5,12 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options
+from nassd.commands.options import add_run_options, size_argument
 from nassd.mvs.reconstruct import check_images, reconstruct
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-from nassd.training.config import parse_size
-from nassd.training.shipped import checkpoint_or_shipped
+from nassd.training.shipped import SHIPPED_MODEL_SIZE, checkpoint_or_shipped
 
 
 def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
@@ -31,9 +30,10 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
                         help="COLMAP camera model SfM estimates (default SIMPLE_RADIAL)")
     parser.add_argument("--num-sources", type=int, default=4,
                         help="source views per view (at most the image count - 1)")
-    parser.add_argument("--max-size", type=int, default=640,
-                        help="longest side of the network input (default 640)")
-    parser.add_argument("--size", type=parse_size, help="network input HxW (overrides --max-size)")
+    parser.add_argument("--max-size", type=int,
+                        help="longest side of the network input (default 640; with the "
+                             "shipped model 320, the size it was trained at)")
+    parser.add_argument("--size", type=size_argument, help="network input HxW (overrides --max-size)")
     parser.add_argument("--batch-size", type=int, default=1, help="views per forward pass")
     parser.add_argument("--min-views", type=int, default=2,
                         help="sources that must agree for a pixel to be fused (default 2)")
@@ -54,11 +54,12 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     check_images(args.images)
     device = choose_device(args.device)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "reconstruct")
+    max_size = args.max_size or (640 if args.checkpoint else max(SHIPPED_MODEL_SIZE))
     net, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
                                         path=checkpoint)
     reconstruct(args.images, args.out_dir, net.to(device), config, device,
                 colmap_model=args.colmap, matcher=args.matcher, camera_model=args.camera_model,
-                num_sources=args.num_sources, size=args.size, max_size=args.max_size,
+                num_sources=args.num_sources, size=args.size, max_size=max_size,
                 batch_size=args.batch_size, min_views=args.min_views,
                 max_reprojection=args.max_reprojection,
                 max_relative_depth=args.max_relative_depth,

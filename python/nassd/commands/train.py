@@ -1,6 +1,7 @@
 """``nassd train``: the command-line front of :func:`nassd.training.train`.
 
-Settings come from defaults, then ``--config`` (YAML), then ``--set KEY=VALUE``, then the flags.
+Settings come from defaults, then ``--preset``, then ``--config`` (YAML), then
+``--set KEY=VALUE``, then the flags.
 """
 
 from __future__ import annotations
@@ -8,16 +9,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import yaml
+
+from nassd.commands.options import size_argument
 from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
-                                   load_config, parse_set_option, parse_size)
+                                   load_config, parse_set_option)
 from nassd.training.loop import train
+from nassd.training.presets import PRESETS
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "train", help="train a model (stage 1 or 2); torchrun for several processes",
-        description="Train NAS. Settings come from --config (YAML), then --set KEY=VALUE, then "
-                    "the flags below. Run under torchrun --nproc_per_node N for DDP.")
+        description="Train NAS. Settings come from --preset, then --config (YAML), then --set "
+                    "KEY=VALUE, then the flags below. Run under torchrun --nproc_per_node N "
+                    "for DDP.")
+    parser.add_argument("--preset", choices=sorted(PRESETS),
+                        help="cpu: the demo's small model, batch 2 (0.65 s a step at 96x128 "
+                             "on 2 cores); default: the paper's model, for a GPU")
     parser.add_argument("--config", type=Path, help="YAML configuration file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any setting, e.g. --set model.feature_base=16")
@@ -28,7 +37,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--num-sources", type=int, help="source views per sample")
     parser.add_argument("--require-normals", action="store_true", default=None,
                         help="make a training sample without a normal file an error")
-    parser.add_argument("--crop", type=parse_size, help="random crop HxW (multiples of 4)")
+    parser.add_argument("--crop", type=size_argument, help="random crop HxW (multiples of 4)")
     parser.add_argument("--batch-size", type=int, help="samples per process and micro-batch")
     parser.add_argument("--accumulate", type=int, help="micro-batches per optimizer step")
     parser.add_argument("--workers", type=int, help="data loader processes")
@@ -67,29 +76,68 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                         help="skip a batch whose loss is NaN/inf instead of stopping")
     parser.add_argument("--time-budget", type=float, help="stop after this many seconds")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    show_config_defaults(parser)
     parser.set_defaults(func=run_train)
     return parser
 
 
+# Flag (argparse dest) -> the setting it overrides.
+FLAG_KEYS = {
+    "stage": "model.stage", "init_from": "init_from", "dataset": "data.dataset",
+    "data_path": "data.path", "num_sources": "data.num_sources",
+    "require_normals": "data.require_normals", "crop": "data.crop",
+    "batch_size": "data.batch_size", "accumulate": "accumulate", "workers": "data.workers",
+    "planes": "model.num_planes", "mindepth": "model.mindepth", "lr": "optim.lr",
+    "steps": "steps", "seed": "seed", "amp": "amp", "ops": "ops",
+    "checkpoint_activations": "checkpoint_activations", "efficient": "efficient",
+    "channels_last": "channels_last", "cudnn_benchmark": "cudnn_benchmark", "device": "device",
+    "sync_bn": "sync_bn", "out_dir": "out_dir", "ckpt_every": "ckpt_every",
+    "keep_last": "keep_last", "log_every": "log_every", "val_every": "val_every",
+    "skip_nonfinite": "skip_nonfinite", "time_budget": "time_budget",
+}
+
+
+def show_config_defaults(parser: argparse.ArgumentParser) -> None:
+    """The flags default to None (unset: the configuration decides); their help shows the
+    configuration's default instead, unless it already says it."""
+    defaults = TrainConfig().to_dict()
+    for action in parser._actions:
+        key = FLAG_KEYS.get(action.dest)
+        if key is None or "default" in (action.help or ""):
+            continue
+        value = defaults
+        for part in key.split("."):
+            value = value[part]
+        if value is not None and value is not False and value != "":
+            action.help = f"{action.help} (default {value})"
+
+
+def file_settings(path) -> dict:
+    """The settings a YAML file (already read by ``load_config``) sets, as dotted keys."""
+    if path is None:
+        return {}
+
+    def flat(values: dict, prefix: str = "") -> dict:
+        out = {}
+        for key, value in values.items():
+            if isinstance(value, dict):
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    return flat(yaml.safe_load(Path(path).read_text()) or {})
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Defaults <- --config <- --set <- flags."""
+    """Defaults <- --preset <- --config <- --set <- flags."""
     config = load_config(args.config)
+    if args.preset:  # where a configuration starts: the file's own settings go over it
+        config = apply_overrides(apply_overrides(TrainConfig(), PRESETS[args.preset]),
+                                 file_settings(args.config))
     config = apply_overrides(config, dict(parse_set_option(s) for s in args.set))
-    flags = {
-        "model.stage": args.stage, "init_from": args.init_from, "data.dataset": args.dataset,
-        "data.path": args.data_path, "data.num_sources": args.num_sources,
-        "data.require_normals": args.require_normals,
-        "data.crop": list(args.crop) if args.crop else None, "data.batch_size": args.batch_size,
-        "accumulate": args.accumulate, "data.workers": args.workers,
-        "model.num_planes": args.planes, "model.mindepth": args.mindepth, "optim.lr": args.lr,
-        "steps": args.steps, "seed": args.seed, "amp": args.amp, "ops": args.ops,
-        "checkpoint_activations": args.checkpoint_activations, "efficient": args.efficient,
-        "channels_last": args.channels_last, "cudnn_benchmark": args.cudnn_benchmark,
-        "device": args.device,
-        "sync_bn": args.sync_bn, "out_dir": args.out_dir, "ckpt_every": args.ckpt_every,
-        "keep_last": args.keep_last, "log_every": args.log_every, "val_every": args.val_every,
-        "skip_nonfinite": args.skip_nonfinite, "time_budget": args.time_budget,
-    }
+    flags = {key: getattr(args, dest) for dest, key in FLAG_KEYS.items()}
+    flags["data.crop"] = list(args.crop) if args.crop else None
     return apply_overrides(config, flags)
 
 

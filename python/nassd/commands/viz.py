@@ -6,13 +6,13 @@ import argparse
 from pathlib import Path
 
 from nassd.commands.evaluate import parse_data_option
-from nassd.commands.options import add_run_options
+from nassd.commands.options import add_run_options, size_argument
 from nassd.data.datasets import ResizedDataset, build_dataset
 from nassd.pictures.figures import add_format_option
 from nassd.pictures.inside import draw_all
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-from nassd.training.config import parse_size
+from nassd.training.shipped import SAMPLE_SCENES, SHIPPED_MODEL_SIZE, checkpoint_or_shipped
 
 
 def parse_pixel(text: str) -> tuple[int, int]:
@@ -29,13 +29,18 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
         description="Draw the probability volume around the ground-truth depth, the plane "
                     "distribution at chosen pixels and each NNet slice's contribution to the "
                     "normal map, for one sample of a data set.")
-    parser.add_argument("--checkpoint", required=True, type=Path, help="a nassd checkpoint")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="a nassd checkpoint (default: the shipped model)")
     parser.add_argument("--data", metavar="NAME=PATH",
-                        help="data set (default: the checkpoint's training data set)")
+                        help="data set (default: the checkpoint's training data set; with the "
+                             "shipped model, the DeMoN samples of a source tree, "
+                             "data/demon_samples)")
     parser.add_argument("--split", default="test", help="scene list / subset (default test)")
     parser.add_argument("--index", type=int, default=0, help="sample index (default 0)")
     parser.add_argument("--num-sources", type=int, help="source views (default: all others)")
-    parser.add_argument("--size", type=parse_size, help="resize the inputs to HxW")
+    parser.add_argument("--size", type=size_argument,
+                        help="resize the inputs to HxW (default: with the shipped model "
+                             "240x320, the size it was trained at)")
     parser.add_argument("--pixel", type=parse_pixel, action="append",
                         help="U,V pixel for a distribution plot (repeatable)")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_viz"), help="output folder")
@@ -47,12 +52,23 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
 
 def run_viz(args: argparse.Namespace) -> int:
     device = choose_device(args.device)
-    model, config = model_from_checkpoint(load_checkpoint(args.checkpoint), ops=args.ops,
-                                          path=args.checkpoint)
+    checkpoint = checkpoint_or_shipped(args.checkpoint, "viz")
+    model, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
+                                          path=checkpoint)
     model.to(device)
-    name, path = (parse_data_option(args.data) if args.data
-                  else (config.data.dataset, config.data.path))
-    dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources), args.size)
+    size = args.size
+    if args.checkpoint is None:
+        size = size or SHIPPED_MODEL_SIZE
+    if args.data:
+        name, path = parse_data_option(args.data)
+    elif args.checkpoint is None:
+        name, path = "demon", SAMPLE_SCENES
+        if not path.is_dir():
+            raise ValueError(f"nassd viz with the shipped model needs --data NAME=PATH (no "
+                             f"DeMoN samples at {path}: not a source tree)")
+    else:
+        name, path = config.data.dataset, config.data.path
+    dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources), size)
     if not 0 <= args.index < len(dataset):
         raise ValueError(f"--index {args.index}: the data set has samples 0..{len(dataset) - 1}")
     written = draw_all(model, dataset[args.index], args.out_dir, device, args.ops, args.pixel,
