@@ -45,8 +45,9 @@ class TrainProgress:
             self.first_step = elapsed
             self.bar.set_description("train", refresh=False)
             if self.budget is None and not self.bar.disable:
-                self.bar.reset()  # the clock of the rate and the time left starts now
-                self.bar.n = self.bar.last_print_n = self.bar.initial = step
+                self.bar.unpause()  # the bar's clock leaves the first step out
+                self.bar.update(step - self.bar.n)
+                self.bar.last_print_n = self.bar.initial = step  # and so does its rate
         if self.budget is None:
             self.bar.update(step - self.bar.n)
             self.bar.set_postfix({**postfix, "first step": f"{self.first_step:.0f} s"},

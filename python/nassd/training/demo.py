@@ -5,8 +5,10 @@ normals and poses), scores the untrained model on the held-out scenes (and on a 
 with ``--demon-dir``), trains a narrow MVDNet for the time budget, scores it again, and writes
 ``metrics.json`` (untrained and trained, side by side), ``summary.png`` (one test image: input,
 ground truth, the untrained and the trained prediction, and the metrics table), ``pictures/``
-(per test image: reference, depth, normals, error) and ``viz/`` (the diagnostics of
-``nassd viz``).
+(per test image: reference, depth, normals, error; ``synthetic_untrained``: the untrained
+model's on the summary's image) and ``viz/`` (the diagnostics of ``nassd viz``). The budget
+covers all of it: what follows training is priced from the costs measured before it
+(:func:`after_training_seconds`). Each training demo trains into a new ``run/``, ``run_2/``, ...
 
 The model is the full architecture with small widths (feature_base 8, 32 planes) and a learning
 rate of 1e-3 rather than the paper's 2e-4: a demo of minutes, not a reproduction of the paper.
@@ -184,7 +186,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     eval_seconds = time.perf_counter() - eval_start
     if pretrained is None:
         # One figure's cost, measured on the untrained model's prediction of the summary's
-        # image (kept: pictures/<name>_untrained.png), prices the figures drawn after training.
+        # image (kept: pictures/synthetic_untrained.png), prices the figures drawn after training.
         figure_start = time.perf_counter()
         save_figure(prediction_figure(shown, before), out_dir / "pictures" / "synthetic_untrained",
                     figure_format)

@@ -340,11 +340,11 @@ class _Trainer:
             save_config(config, self.out_dir / "config.yaml")
             manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
             logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
-        bar = TrainProgress(config.steps, self.start_step, config.time_budget,
-                            main and self.progress)
         if main:
             budget = (f" or {config.time_budget:g} s" if config.time_budget is not None else "")
             print(f"training steps {self.start_step + 1} to {config.steps}{budget}", flush=True)
+        bar = TrainProgress(config.steps, self.start_step, config.time_budget,
+                            main and self.progress)
         batches = iter(self.loader)
         started = time.perf_counter()
         interval: list[float] = []
