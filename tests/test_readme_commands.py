@@ -90,7 +90,8 @@ def test_the_readme_has_the_walk_through_and_every_command_is_run_or_skipped_for
                for c in run), run
     for command in run:
         assert command.split()[0] in ("nassd", "python"), command
-        assert "../shared" not in command and "/work/" not in command, command
+        # Paths inside the clone only: nothing absolute, nothing beside it.
+        assert not re.search(r"(^|[\s=])(/|\.\./)", command), command
 
 
 @pytest.mark.slow
