@@ -341,7 +341,7 @@ class _Trainer:
             manager = CheckpointManager(self.out_dir / "checkpoints", config.keep_last)
             logger = TrainLogger(self.out_dir, self.start_step if self.start_step else None)
         if main:
-            budget = (f" or {config.time_budget:g} s" if config.time_budget is not None else "")
+            budget = (f" or {config.time_budget:.0f} s" if config.time_budget is not None else "")
             print(f"training steps {self.start_step + 1} to {config.steps}{budget}", flush=True)
         bar = TrainProgress(config.steps, self.start_step, config.time_budget,
                             main and self.progress)
