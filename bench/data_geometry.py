@@ -2,7 +2,7 @@
 the first two views of every scene, summarised per data set (quantiles), to compare synthetic
 data against real captures.
 
-    PYTHONPATH=.:python python bench/data_geometry.py demon=../shared/data/demon_samples \
+    PYTHONPATH=.:python python bench/data_geometry.py demon=data/demon_samples \
         photo=data/photo [--json out.json]
 
 Per scene (views 0 and 1): the baseline |c1 - c0| in metres, the relative rotation in degrees,

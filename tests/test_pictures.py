@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
-from nassd.data.synthetic import write_synthetic_dataset
+from nassd.data.synthetic.dataset import write_synthetic_dataset
 from nassd.pictures.figures import (DEPTH_CMAP, DPI, ERROR_CMAP, MASKED, PROBABILITY_CMAP,
                                     depth_panel, error_panel, figure_caption, map_figure,
                                     normal_colors, normal_legend, normal_panel, prediction_figure,
