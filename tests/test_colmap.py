@@ -213,10 +213,13 @@ def test_one_depth_range_for_every_view(tmp_path, fresh_seed):
     touch_images(tmp_path / "images", names)
     views = read_colmap_model(model, tmp_path / "images")
     pooled = np.concatenate([views.point_depths(i) for i in range(len(views))])
+    pooled = pooled[pooled > 0]                      # the points in front of their camera
     assert scene_depth_range(views, (0, 100)) == pytest.approx((pooled.min(), pooled.max()))
     near, far = scene_depth_range(views)
+    # the percentiles of all views' points pooled, not of one view's: one range for all
+    assert (near, far) == pytest.approx(tuple(np.percentile(pooled, (1, 99))))
     per_view = np.array([depth_range(views, i) for i in range(len(views))])
-    assert per_view[:, 0].min() <= near < far <= per_view[:, 1].max()
+    assert not np.allclose(per_view, (near, far)) and near < far
 
 
 def test_resampling_to_other_intrinsics_is_the_pixel_homography(fresh_seed):

@@ -33,6 +33,10 @@ SKIPPED = {
     "nassd train --dataset": "the GPU's full-width model (minutes a step on a CPU)",
     "python -c": "prints the build information (tests/test_build.py)",
     "bash ": "a benchmark script",
+    "PYTHONPATH=": "a development tool of the source tree (the mutation run takes 20 minutes: "
+                   "tests/test_mutation_run.py)",
+    "colmap ": "COLMAP's own program, not installed here (its fusion is run through pycolmap: "
+               "tests/test_colmap_dense.py)",
 }
 # The small size: (pattern, replacement), applied in order to every command run.
 SMALL = [
