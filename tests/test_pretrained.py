@@ -3,13 +3,14 @@ on photographic synthetic scenes rendered here and on the real DeMoN samples.
 
 Skipped while no shipped model file exists; the DeMoN cases also while no samples are found.
 """
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cli_helpers import run_cli
-from sample_data import demon_scenes
+from sample_data import DEMON_SAMPLES, demon_scenes
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.data import DemonDataset
 from nassd.data.synthetic.dataset import write_synthetic_dataset
@@ -96,3 +97,15 @@ def test_reconstruct_runs_the_shipped_model_at_its_size_unless_told(tmp_path, mo
     assert run_cli("reconstruct", tmp_path, tmp_path / "out", "--device", "cpu",
                    "--checkpoint", SHIPPED) == 0
     assert sizes == [320, 480, 640]
+
+
+def test_evaluate_without_a_checkpoint_scores_the_shipped_model_on_the_samples(tmp_path):
+    # The shipped model's training data is not on a user's machine: the repository's samples
+    # at the model's size are scored instead, with the numbers of --data demon=... --size 240x320.
+    assert run_cli("evaluate", "--device", "cpu", "--out-dir", tmp_path / "default",
+                   "--no-progress") == 0
+    assert run_cli("evaluate", "--device", "cpu", "--out-dir", tmp_path / "named",
+                   "--data", f"demon={DEMON_SAMPLES}", "--size", "240x320", "--no-progress") == 0
+    default, named = (json.loads((tmp_path / d / "metrics.json").read_text())["results"]
+                      for d in ("default", "named"))
+    assert list(default) == ["demon"] and default == named

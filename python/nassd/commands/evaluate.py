@@ -38,7 +38,8 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="a nassd checkpoint (default: the shipped model)")
     parser.add_argument("--data", action="append", default=[], metavar="NAME=PATH",
                         help="data set to evaluate (repeatable; default: the checkpoint's "
-                             "training data set, test split)")
+                             "training data set, test split; for the shipped model the "
+                             "repository's DeMoN samples at 240x320)")
     parser.add_argument("--split", default="test", help="scene list / subset (default test)")
     parser.add_argument("--num-sources", type=int,
                         help="source views per sample (default: all other frames of a scene)")
@@ -78,7 +79,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                          f"{args.batch_size}")
     if args.batch_size > 1 and args.size is None:
         raise ValueError("--batch-size > 1 needs --size HxW (images of one size to batch)")
-    from nassd.training.shipped import checkpoint_or_shipped
+    from nassd.training.shipped import SHIPPED_MODEL_SIZE, checkpoint_or_shipped, sample_data
 
     writable_dir(args.out_dir)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "evaluate")
@@ -90,7 +91,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
         from nassd.models.inference import fast_inference
 
         model = fast_inference(model, device)
-    data = [parse_data_option(d) for d in args.data] or [(config.data.dataset, config.data.path)]
+    data = [parse_data_option(d) for d in args.data]
+    size = args.size
+    if not data and args.checkpoint is None:  # the shipped model on the repository's samples
+        data, size = [sample_data("evaluate")], size or SHIPPED_MODEL_SIZE
+    data = data or [(config.data.dataset, config.data.path)]
     depth_range = protocols.depth_range(args.protocol, config.model.mindepth,
                                         config.model.num_planes, args.max_depth)
     summaries, rows = {}, {}
@@ -98,11 +103,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
         label = name if sum(n == name for n, _ in data) == 1 else f"{name}:{Path(path).name}"
         dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources,
                                                normal_decoding=protocols.normal_decoding(
-                                                   args.protocol)), args.size)
-        size = "x".join(map(str, args.size)) if args.size else "native-size"
+                                                   args.protocol)), size)
+        shown = "x".join(map(str, size)) if size else "native-size"
         caption = (lambda i, d=dataset: figure_caption(checkpoint, ckpt["step"],
                                                        describe_sample(d, i)))
-        with smaller_size_on_out_of_memory(f"{size} images of --data {name}={path}"):
+        with smaller_size_on_out_of_memory(f"{shown} images of --data {name}={path}"):
             report = evaluate_model(model, dataset, device, depth_range, name in STEREO_DATASETS,
                                     args.amp, args.max_samples, not args.no_progress,
                                     desc=label, batch_size=args.batch_size,

@@ -12,7 +12,7 @@ from nassd.pictures.figures import add_format_option, figure_caption
 from nassd.pictures.inside import draw_all
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
-from nassd.training.shipped import SAMPLE_SCENES, SHIPPED_MODEL_SIZE, checkpoint_or_shipped
+from nassd.training.shipped import SHIPPED_MODEL_SIZE, checkpoint_or_shipped, sample_data
 
 
 def parse_pixel(text: str) -> tuple[int, int]:
@@ -62,10 +62,7 @@ def run_viz(args: argparse.Namespace) -> int:
     if args.data:
         name, path = parse_data_option(args.data)
     elif args.checkpoint is None:
-        name, path = "demon", SAMPLE_SCENES
-        if not path.is_dir():
-            raise ValueError(f"nassd viz with the shipped model needs --data NAME=PATH (no "
-                             f"DeMoN samples at {path}: not a source tree)")
+        name, path = sample_data("viz")
     else:
         name, path = config.data.dataset, config.data.path
     dataset = ResizedDataset(build_dataset(name, path, args.split, args.num_sources), size)

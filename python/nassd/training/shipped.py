@@ -12,7 +12,8 @@ SHIPPED_MODEL_NAME = "nassd_synthetic_bf16.pt"
 # crops that keep their focal length): the commands run it at about this size by default.
 SHIPPED_MODEL_SIZE = (240, 320)
 _PACKAGE = Path(__file__).resolve().parents[1]  # nassd/
-# The two DeMoN samples of a source tree (data/demon_samples), that viz shows by default.
+# The two DeMoN samples of a source tree (data/demon_samples): viz and evaluate's data when
+# they run the shipped model (its training data is not on a user's machine).
 SAMPLE_SCENES = _PACKAGE.parents[1] / "data" / "demon_samples"
 SHIPPED_MODEL_PLACES = (_PACKAGE / "weights" / SHIPPED_MODEL_NAME,
                         _PACKAGE.parents[1] / "models" / SHIPPED_MODEL_NAME)
@@ -35,3 +36,12 @@ def checkpoint_or_shipped(checkpoint: Optional[Path], command: str) -> Path:
                          f"installation has no shipped model ({places})")
     print(f"no --checkpoint: using the shipped model {shipped}")
     return shipped
+
+
+def sample_data(command: str) -> tuple[str, Path]:
+    """``("demon", data/demon_samples)``, the data a command runs the shipped model on by
+    default, or a clear error where this installation has no samples (not a source tree)."""
+    if not SAMPLE_SCENES.is_dir():
+        raise ValueError(f"nassd {command} with the shipped model needs --data NAME=PATH (no "
+                         f"DeMoN samples at {SAMPLE_SCENES}: not a source tree)")
+    return "demon", SAMPLE_SCENES
