@@ -18,7 +18,7 @@ is 0 when the check passes.
     PYTHONPATH=.:python python bench/loss_curve.py --device cuda --out $OUT/loss-curve
     # CPU check at a tiny size:
     PYTHONPATH=.:python python bench/loss_curve.py --device cpu --tiny --steps 3 --first 3 \\
-        --size 32x48 --scenes 3 --out /tmp/loss-curve
+        --size 32x48 --scenes 3 --out build/loss-curve
 """
 from __future__ import annotations
 

@@ -32,9 +32,9 @@ CPU check of the whole loop at a tiny size (tests/test_study.py runs it: two job
 each filed, then the report; nothing lands in the repo):
     export PYTHONPATH=.:python STUDY_BUILD=0 STUDY_SIZE=32x48 STUDY_SCENES=6 STUDY_PLANES=8 \
         STUDY_BATCH=2 STUDY_LOADERS=0 STUDY_DEVICE=cpu STUDY_CONFIG=tiny.yaml \
-        STUDY_WORK=/tmp/w STUDY_CARRIED=/tmp/c  # tiny.yaml: small widths
-    OUT=/tmp/j1 bash bench/study_job.sh b_seed0 b 0 6 3
-    python bench/study_drive.py --results /tmp/r --carried /tmp/c collect b_seed0 /tmp/j1
+        STUDY_WORK=build/w STUDY_CARRIED=build/c  # tiny.yaml: small widths
+    OUT=build/j1 bash bench/study_job.sh b_seed0 b 0 6 3
+    python bench/study_drive.py --results build/r --carried build/c collect b_seed0 build/j1
 """
 
 from __future__ import annotations
