@@ -190,27 +190,36 @@ def test_nonfinite_weights_are_never_saved(data_dir, tmp_path, monkeypatch):
     assert not list((tmp_path / "run" / "checkpoints").glob("*.pt"))
 
 
-def test_an_error_in_a_data_file_saves_the_last_step(data_dir, tmp_path, monkeypatch):
+class _ChangedRead(torch.utils.data.Dataset):
+    """The training data with its ``n``-th read (counted from 1) replaced by
+    ``change(base, index)``."""
+
+    def __init__(self, base, n, change):
+        self.base, self.n, self.change, self.reads = base, n, change, 0
+        self.samples_with_normals = base.samples_with_normals
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, index):
+        self.reads += 1
+        return self.change(self.base, index) if self.reads == self.n else self.base[index]
+
+
+def change_read(monkeypatch, n, change):
+    """Make the training loop's data set a :class:`_ChangedRead` of the one it builds."""
     import nassd.training.loop as train_module
 
     build = train_module.build_dataset
-
-    class BadFileAtFifthRead(torch.utils.data.Dataset):
-        def __init__(self, base):
-            self.base, self.reads = base, 0
-            self.samples_with_normals = base.samples_with_normals
-
-        def __len__(self):
-            return len(self.base)
-
-        def __getitem__(self, index):
-            self.reads += 1
-            if self.reads == 5:   # step 3's first sample (batch size 2)
-                raise ValueError("scene_00000/0001.npy: not a depth map")
-            return self.base[index]
-
     monkeypatch.setattr(train_module, "build_dataset",
-                        lambda *args, **kwargs: BadFileAtFifthRead(build(*args, **kwargs)))
+                        lambda *args, **kwargs: _ChangedRead(build(*args, **kwargs), n, change))
+
+
+def test_an_error_in_a_data_file_saves_the_last_step(data_dir, tmp_path, monkeypatch):
+    def bad_file(base, index):
+        raise ValueError("scene_00000/0001.npy: not a depth map")
+
+    change_read(monkeypatch, 5, bad_file)   # step 3's first sample (batch size 2)
     with pytest.raises(ValueError, match="0001.npy: not a depth map"):
         train(tiny_config(data_dir, tmp_path / "run", steps=5, ckpt_every=100), progress=False)
     monkeypatch.undo()
@@ -287,31 +296,13 @@ def test_cudnn_benchmark_is_the_gpu_default_and_a_switch(data_dir, tmp_path):
 
 
 def test_a_skipped_step_leaves_every_buffer_as_it_was(data_dir, tmp_path, monkeypatch):
-    import nassd.training.loop as train_module
+    def nan_image(base, index):
+        sample = base[index]
+        return {**sample, "ref_image": torch.full_like(sample["ref_image"], float("nan"))}
 
-    build = train_module.build_dataset
-
-    class NaNImageAtThirdRead(torch.utils.data.Dataset):
-        """One sample of step 2 (batch size 2: reads 3 and 4) has a NaN image: its forward
-        pass turns BatchNorm's running statistics to NaN before the loss is seen."""
-
-        def __init__(self, base):
-            self.base, self.reads = base, 0
-            self.samples_with_normals = base.samples_with_normals
-
-        def __len__(self):
-            return len(self.base)
-
-        def __getitem__(self, index):
-            self.reads += 1
-            sample = self.base[index]
-            if self.reads == 3:
-                sample = {**sample, "ref_image": torch.full_like(sample["ref_image"],
-                                                                 float("nan"))}
-            return sample
-
-    monkeypatch.setattr(train_module, "build_dataset",
-                        lambda *args, **kwargs: NaNImageAtThirdRead(build(*args, **kwargs)))
+    # One sample of step 2 (batch size 2: reads 3 and 4) has a NaN image: its forward pass
+    # turns BatchNorm's running statistics to NaN before the loss is seen.
+    change_read(monkeypatch, 3, nan_image)
     run = tmp_path / "run"
     result = train(tiny_config(data_dir, run, steps=3, ckpt_every=1, skip_nonfinite=True,
                                keep_last=3), progress=False)

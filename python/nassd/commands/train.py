@@ -13,7 +13,7 @@ import yaml
 
 from nassd.commands.options import size_argument
 from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
-                                   load_config, parse_set_option)
+                                   flat_settings, load_config, parse_set_option)
 from nassd.training.loop import train
 from nassd.training.presets import PRESETS
 
@@ -116,17 +116,7 @@ def file_settings(path) -> dict:
     """The settings a YAML file (already read by ``load_config``) sets, as dotted keys."""
     if path is None:
         return {}
-
-    def flat(values: dict, prefix: str = "") -> dict:
-        out = {}
-        for key, value in values.items():
-            if isinstance(value, dict):
-                out.update(flat(value, f"{prefix}{key}."))
-            else:
-                out[f"{prefix}{key}"] = value
-        return out
-
-    return flat(yaml.safe_load(Path(path).read_text()) or {})
+    return flat_settings(yaml.safe_load(Path(path).read_text()) or {})
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

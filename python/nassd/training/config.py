@@ -286,3 +286,15 @@ def parse_size(text: str) -> tuple[int, int]:
     if height < 1 or width < 1:
         raise ValueError(f"size must be positive, got {text!r}")
     return height, width
+
+
+def flat_settings(values: dict, prefix: str = "") -> dict:
+    """A nested settings dict as dotted keys: ``{"model": {"stage": 1}}`` ->
+    ``{"model.stage": 1}``."""
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(flat_settings(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out

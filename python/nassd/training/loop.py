@@ -50,7 +50,7 @@ from nassd.training.checkpoint import (CheckpointError, CheckpointManager, captu
                                        latest_checkpoint, load_checkpoint,
                                        newest_intact_checkpoint, nonfinite_entry,
                                        restore_rng_state)
-from nassd.training.config import TrainConfig, config_from_dict, save_config
+from nassd.training.config import TrainConfig, config_from_dict, flat_settings, save_config
 from nassd.training.losses import NASLoss, depth_mask
 from nassd.training.memory_plan import plan_checkpointing
 from nassd.training.run_folder import locked_run_folder, run_folder_error
@@ -142,7 +142,8 @@ def resolve_resume(config: TrainConfig, resume: str) -> tuple[TrainConfig, dict,
     for key in RESUMABLE_CHANGES:
         saved[key] = current[key]
     saved["data"]["workers"] = current["data"]["workers"]
-    ignored = [key for key, value in _flat(current).items() if _flat(saved)[key] != value]
+    saved_flat = flat_settings(saved)
+    ignored = [key for key, value in flat_settings(current).items() if saved_flat[key] != value]
     if ignored:
         warnings.warn(f"resuming {path}: keeping its settings of {', '.join(ignored)} "
                       "(a resumed run continues the run it saved)", stacklevel=2)
@@ -154,16 +155,6 @@ def _first_reason(error: Exception, limit: int = 300) -> str:
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
     reason = lines[1] if len(lines) > 1 else (lines or [type(error).__name__])[0]
     return reason if len(reason) <= limit else reason[:limit - 3] + "..."
-
-
-def _flat(values: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def train(config: TrainConfig, resume: Optional[str] = None, progress: bool = True) -> TrainResult:
@@ -232,7 +223,8 @@ class _Trainer:
 
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = config.cudnn_benchmark_on(self.device)
-        if context.is_main:  # a sign of life: on a CPU a full-width model's first step takes minutes
+        # A sign of life: on a CPU a full-width model's first step takes minutes.
+        if context.is_main:
             print(f"building the model (stage {config.model.stage}, "
                   f"{config.model.num_planes} planes) on {self.device}", flush=True)
         self.model = build_model(config, self.device, self._checkpointing()).to(self.device)
@@ -266,8 +258,9 @@ class _Trainer:
             self._restore(ckpt, ckpt_path)
 
     def _checkpointing(self) -> Optional[bool]:
-        """Unset on a GPU: off when the step fits the card without it (nassd.training.memory_plan), the
-        same on every rank; otherwise the configuration's choice (None)."""
+        """Unset on a GPU: off when the step fits the card without it
+        (nassd.training.memory_plan), the same on every rank; otherwise the configuration's
+        choice (None)."""
         config = self.config
         if config.checkpoint_activations is not None or self.device.type != "cuda":
             return None
