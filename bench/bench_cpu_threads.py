@@ -65,7 +65,8 @@ def run_demo(policy: str, budget: float, data: Path, work: Path) -> dict:
                 "threads": None, "demo_error": done.stdout.strip().splitlines()[-1]}
     facts = json.loads((out / "metrics.json").read_text())
     return {"demo_steps": facts["steps"], "demo_seconds": round(facts["seconds"], 1),
-            "demo_wall_s": round(wall, 1), "threads": facts.get("threads")}
+            "demo_train_s": round(facts["train_seconds"], 1), "demo_wall_s": round(wall, 1),
+            "threads": facts.get("threads")}
 
 
 def run_tests(policy: str, tests) -> dict:
@@ -131,20 +132,29 @@ def main() -> None:
             finally:
                 stop_load(load)
 
-    quiet = {r["policy"]: r["demo_steps"] for r in rows if r["condition"] == "quiet"}
-    print(f"\n{'policy':8} {'condition':8} {'load':>5} {'threads':>7} {'steps':>6} "
-          f"{'of quiet':>8} {'demo s':>7} {'tests s':>8}")
+    # A loaded row's training speed (steps per second of training) over the quiet row's: the
+    # share of the quiet steps the demo could reach if nothing but training took its time.
+    quiet = {r["policy"]: r for r in rows if r["condition"] == "quiet"}
     for r in rows:
-        share = r["demo_steps"] / max(quiet.get(r["policy"], 0), 1)
+        base = quiet.get(r["policy"], {})
+        r["steps_of_quiet"] = round(r["demo_steps"] / max(base.get("demo_steps", 0), 1), 3)
+        if r.get("demo_train_s") and base.get("demo_train_s") and base["demo_steps"]:
+            r["speed_of_quiet"] = round((r["demo_steps"] / r["demo_train_s"])
+                                        / (base["demo_steps"] / base["demo_train_s"]), 3)
+    print(f"\n{'policy':8} {'condition':8} {'load':>5} {'threads':>7} {'steps':>6} "
+          f"{'of quiet':>8} {'speed':>6} {'demo s':>7} {'tests s':>8}")
+    for r in rows:
         print(f"{r['policy']:8} {r['condition']:8} {r['loadavg_1min_before']:5.1f} "
-              f"{str(r['threads']):>7} {r['demo_steps']:6d} {share:8.0%} "
-              f"{r['demo_seconds'] or 0:7.1f} {r['tests_wall_s']:8.1f}")
+              f"{str(r['threads']):>7} {r['demo_steps']:6d} {r['steps_of_quiet']:8.0%} "
+              f"{r.get('speed_of_quiet', float('nan')):6.0%} {r['demo_seconds'] or 0:7.1f} "
+              f"{r['tests_wall_s']:8.1f}")
     if args.json:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                                 capture_output=True, text=True).stdout.strip()
         result = {"card": f"{CORES}-core CPU VM", "torch": torch.__version__, "commit": commit,
                   "command": "PYTHONPATH=.:python python bench/bench_cpu_threads.py "
-                             f"--budget {args.budget:g} --load {args.load} --json {args.json}",
+                             f"--budget {args.budget:g} --load {args.load} --policies "
+                             f"{' '.join(args.policies)} --json {args.json}",
                   "quiet": "without the added busy processes; the machine's own background "
                            "load (other work) is in loadavg_1min_before/after",
                   "added_load": f"{args.load} x python -c 'while True: pass'",

@@ -139,12 +139,25 @@ def test_demo_with_a_tiny_budget(tmp_path, capsys):
     assert earlier.read_bytes() == b"an earlier run"
     assert report["checkpoint"].startswith(str(tmp_path / "run_2" / "checkpoints"))
     assert f"this one trains into {tmp_path / 'run_2'}" in out
+    assert "fitted in the budget" not in out   # --steps stopped it, not the budget
     assert {"synthetic/untrained", "synthetic/trained"} <= set(report["results"])
     assert (tmp_path / "pictures" / "synthetic_000.png").is_file()
     assert (tmp_path / "viz" / "overview.png").is_file()
     assert f"Summary figure (input, ground truth, untrained and trained prediction, metrics): " \
            f"{tmp_path / 'summary.png'}" in out
     assert (tmp_path / "summary.png").stat().st_size > 0
+
+
+def test_a_demo_cut_short_by_its_budget_says_what_budget_would_do():
+    from nassd.training.demo import ENOUGH_STEPS, busy_hint
+
+    # 37 steps in 74 s of training, 121 s in all: 2 s a step, so ENOUGH_STEPS need about
+    # 121 + (ENOUGH_STEPS - 37) * 2 s, rounded up to 10 s.
+    hint = busy_hint(37, 74.0, 121.0)
+    needed = 121 + (ENOUGH_STEPS - 37) * 2
+    assert hint.startswith("only 37 steps (2.0 s a step) fitted in the budget (load average ")
+    assert hint.endswith(f"--budget-seconds {-(-needed // 10) * 10}")
+    assert busy_hint(ENOUGH_STEPS, 100.0, 180.0) is None and busy_hint(0, 0.0, 60.0) is None
 
 
 def test_bench_runs_the_scripts_or_says_where_they_are(tmp_path, monkeypatch, capfd):

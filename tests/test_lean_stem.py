@@ -82,7 +82,10 @@ def test_stem_gradcheck(fresh_seed):
     head = _head(3, fresh_seed, train=True, momentum=None)
     parts, depths, K = _inputs(fresh_seed, (2, 1), 8, 3, 4, "cpu")
     parts = [p.detach().requires_grad_(True) for p in parts]
-    assert torch.autograd.gradcheck(lambda *ps: _lean(head, ps, depths, K, 3), parts)
+    # fast_mode: the Jacobian against random vectors (one backward per output vector, not per
+    # element); the full per-element Jacobian of three BatchNorms took 16 s here
+    assert torch.autograd.gradcheck(lambda *ps: _lean(head, ps, depths, K, 3), parts,
+                                    fast_mode=True)
 
 
 def test_stem_names_a_layer_it_cannot_run():

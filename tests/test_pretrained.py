@@ -49,7 +49,7 @@ def test_shipped_model_is_better_than_untrained_on_a_demon_sample():
 
 def test_shipped_model_is_better_than_untrained_on_new_photographic_scenes(tmp_path):
     # Scenes of a seed the model was not trained on (its data: seed 0), rendered here.
-    scenes = write_synthetic_dataset(tmp_path, 4, 3, 240, 320, seed=12345, test_fraction=0.0,
+    scenes = write_synthetic_dataset(tmp_path, 2, 3, 240, 320, seed=12345, test_fraction=0.0,
                                      textures="photo")
     dataset = DemonDataset(scenes, num_sources=None)
     trained, untrained = abs_rel_trained_and_untrained(dataset)

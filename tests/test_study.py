@@ -3,6 +3,8 @@
 Two preemptible jobs of one run on the CPU: the first trains 3 of 6 steps and packs its
 checkpoint, the driver files it, the second resumes from the carried parts to step 6; the
 report then tabulates both rows and plots them. Everything is written under tmp_path.
+Marked slow (about a minute: 14 interpreter starts): the study runs on a GPU machine, and
+`pytest --slow` checks its loop before a study is started.
 """
 import csv
 import json
@@ -42,6 +44,7 @@ def job(env, out: Path, total: int, steps: int):
     return json.loads((out / "result.json").read_text())
 
 
+@pytest.mark.slow
 def test_two_jobs_resume_and_are_filed_and_reported(tmp_path, study_env):
     results, carried = tmp_path / "results", tmp_path / "carried"
     drive = ["--results", str(results), "--carried", str(carried)]

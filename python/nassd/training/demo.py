@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Optional
@@ -52,6 +53,9 @@ EVAL_BATCH = 4  # images per forward pass when scoring
 # probability offsets and row, distributions, NNet slices) and the summary, which costs about
 # two prediction figures (measured: bench/RESULTS.md, "CPU threads").
 AFTER_TRAINING_FIGURES = 5 + 2
+# Steps that show the model learning: the default budget (180 s) trains about this many on this
+# project's 2-core VM when it is quiet (bench/RESULTS.md, "CPU threads").
+ENOUGH_STEPS = 250
 # Metrics printed for the untrained and the trained model.
 SHOWN = ("abs_rel", "abs_diff", "rmse", "delta_1_25", "normal_mean", "normal_pct_30")
 
@@ -113,6 +117,24 @@ def comparison(untrained: dict[str, EvalReport], trained: dict[str, EvalReport])
         results[f"{name} untrained"] = untrained[name].summary.get("all", {})
         results[f"{name} trained"] = trained[name].summary.get("all", {})
     return format_table(results, SHOWN, "model")
+
+
+def busy_hint(steps: int, train_seconds: float, seconds: float) -> Optional[str]:
+    """What to do when the budget trained fewer than ENOUGH_STEPS: the machine's load and the
+    budget that trains ENOUGH_STEPS at the speed this demo ran at; None when enough ran.
+
+    A busy CPU is shared by its runnable threads: with 4 other busy processes on 2 cores the
+    demo's two threads get about a third of the machine, and each step takes about three times
+    as long (bench/RESULTS.md), so more budget is the only remedy."""
+    if steps <= 0 or steps >= ENOUGH_STEPS:
+        return None
+    step_seconds = train_seconds / steps
+    needed = seconds + (ENOUGH_STEPS - steps) * step_seconds
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"only {steps} steps ({step_seconds:.1f} s a step) fitted in the budget (load average "
+            f"{load:.1f} on {cores} cores); about {ENOUGH_STEPS} show the model learning: "
+            f"--budget-seconds {math.ceil(needed / 10) * 10}")
 
 
 def improved(before: dict, after: dict) -> bool:
@@ -205,7 +227,9 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
                 f"{figures} figures and the rest take about {reserve:.0f} s on this machine "
                 f"now; give more, or fewer --pictures")
         say(f"training for up to {budget:.0f} s")
+        train_start = time.perf_counter()
         result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
+        train_seconds = time.perf_counter() - train_start
         say(f"trained {result.step} steps")
         checkpoint, steps = result.checkpoint, result.step
         model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=ops,
@@ -213,6 +237,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     else:
         checkpoint, steps = pretrained_path, int(pretrained_ckpt["step"])
         model, _ = model_from_checkpoint(pretrained_ckpt, ops=ops, path=checkpoint)
+        train_seconds = None
     say("scoring the trained model, drawing its pictures")
     trained = evaluate_all(model.to(device), "trained", True, checkpoint, steps)
     say("drawing the diagnostics (viz/)")
@@ -242,8 +267,13 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
                  for name in trained for state, reports in (("untrained", untrained),
                                                             ("trained", trained))}
     rows = {f"{name}/trained": trained[name].rows for name in trained}
-    facts = {"steps": steps, "seconds": time.perf_counter() - start, "improved": verdicts,
-             "checkpoint": str(checkpoint), "pretrained": pretrained is not None,
+    seconds = time.perf_counter() - start
+    hint = (busy_hint(steps, train_seconds, seconds)
+            if pretrained is None and result.stop_reason == "time budget" else None)
+    if hint:
+        print(hint)
+    facts = {"steps": steps, "seconds": seconds, "train_seconds": train_seconds,
+             "improved": verdicts, "checkpoint": str(checkpoint), "pretrained": pretrained is not None,
              "device": str(device), "threads": torch.get_num_threads()}
     json_path, _ = write_report(out_dir, summaries, rows, facts)
     print(f"\n{time.perf_counter() - start:.0f} s in all. Metrics: {json_path}; pictures: "
