@@ -18,6 +18,10 @@ line and the tests keep a user's OMP_* choice, so the old behaviour is reproduci
 - ``one``: one thread (``OMP_NUM_THREADS=1``, with the new passive wait), the workaround the
   collapse was first met with.
 
+``--step-threads N ...`` adds, in each condition, one training step of the demo's model
+(bench/bench_cpu_train.py at 96x64, batch 2) timed with ``OMP_NUM_THREADS=N`` for each N: whether
+more threads than cores win a larger share of a loaded machine.
+
     PYTHONPATH=.:python python bench/bench_cpu_threads.py --json bench/results/cpu-threads.json
 """
 from __future__ import annotations
@@ -80,6 +84,24 @@ def run_tests(policy: str, tests) -> dict:
     return {"tests_wall_s": round(wall, 1), "tests_summary": done.stdout.strip().splitlines()[-1]}
 
 
+def time_step(threads: int, work: Path) -> dict:
+    """One demo-model training step's median (bench_cpu_train.py) with ``threads`` threads."""
+    out = work / f"step-{threads}.json"
+    from nassd.runtime.threads import configure_environment
+
+    env = dict(environment("new"), OMP_NUM_THREADS=str(threads))
+    configure_environment(env)  # the wait policy the command line sets (bench_cpu_train.py's
+    # own import of torch would otherwise run libgomp's spinning default)
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_cpu_train.py"), "--sizes",
+                           "96x64:2", "--layouts", "channels_last_3d", "--warmup", "2", "--iters",
+                           "6", "--json", str(out)], env=env, cwd=ROOT, capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"bench_cpu_train.py failed with {threads} threads:\n{done.stderr[-2000:]}")
+    (row,) = json.loads(out.read_text())["rows"]
+    return {"threads": threads, "step_ms": round(row["channels_last_3d_ms"], 1)}
+
+
 def start_load(count: int) -> list:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
 
@@ -96,17 +118,19 @@ def main() -> None:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--budget", type=float, default=120.0, help="demo --budget-seconds")
     parser.add_argument("--load", type=int, default=4, help="busy processes added")
-    parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES))
+    parser.add_argument("--policies", nargs="*", choices=POLICIES, default=list(POLICIES))
     parser.add_argument("--tests", nargs="+", default=list(TESTS), help="the test subset")
     parser.add_argument("--settle", type=float, default=30.0,
                         help="seconds between starting the load and the first loaded run "
                              "(the load average follows with a 1-minute time constant)")
+    parser.add_argument("--step-threads", type=int, nargs="*", default=[],
+                        help="also time one training step with each of these thread counts")
     parser.add_argument("--json", type=Path, help="write the rows here")
     args = parser.parse_args()
 
     import torch
 
-    rows = []
+    rows, steps = [], []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         data = work / "data"
@@ -129,6 +153,10 @@ def main() -> None:
                     row["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
+                for threads in args.step_threads:
+                    steps.append({"condition": condition, **time_step(threads, work),
+                                  "loadavg_1min": round(os.getloadavg()[0], 2)})
+                    print(json.dumps(steps[-1]), flush=True)
             finally:
                 stop_load(load)
 
@@ -154,11 +182,15 @@ def main() -> None:
         result = {"card": f"{CORES}-core CPU VM", "torch": torch.__version__, "commit": commit,
                   "command": "PYTHONPATH=.:python python bench/bench_cpu_threads.py "
                              f"--budget {args.budget:g} --load {args.load} --policies "
-                             f"{' '.join(args.policies)} --json {args.json}",
+                             f"{' '.join(args.policies)}"
+                             + "".join(f" --step-threads {' '.join(map(str, args.step_threads))}"
+                                       for _ in args.step_threads[:1])
+                             + f" --json {args.json}",
                   "quiet": "without the added busy processes; the machine's own background "
                            "load (other work) is in loadavg_1min_before/after",
                   "added_load": f"{args.load} x python -c 'while True: pass'",
-                  "tests": list(args.tests), "demo_budget_s": args.budget, "rows": rows}
+                  "tests": list(args.tests), "demo_budget_s": args.budget, "rows": rows,
+                  "steps": steps}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 
