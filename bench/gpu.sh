@@ -108,9 +108,10 @@ else
   exit 1
 fi
 
+# -o addopts= drops pyproject's "-n auto" (pytest-xdist's workers): one GPU, and no xdist there.
 if [ "${GPU_TESTS:-1}" != 0 ]; then
   # shellcheck disable=SC2086
-  step tests "$OUT/tests.log" "${TESTS_TIMEOUT:-300}" "$PY" -m pytest ${PYTEST_ARGS:--q -x} || true
+  step tests "$OUT/tests.log" "${TESTS_TIMEOUT:-300}" "$PY" -m pytest -o addopts= ${PYTEST_ARGS:--q -x} || true
 fi
 
 if [ "${GPU_SANITIZER:-0}" = 1 ]; then
@@ -125,12 +126,12 @@ if [ "${GPU_SANITIZER:-0}" = 1 ]; then
     # shellcheck disable=SC2086
     step memcheck "$OUT/sanitizer.log" "${SANITIZER_TIMEOUT:-240}" \
       env PYTORCH_NO_CUDA_MEMORY_CACHING=1 "$SAN" --tool memcheck --error-exitcode 1 \
-      --print-limit 20 "$PY" -m pytest -q -x -p no:cacheprovider -k "${SANITIZER_K:-$SAN_K_DEFAULT}" \
+      --print-limit 20 "$PY" -m pytest -o addopts= -q -x -p no:cacheprovider -k "${SANITIZER_K:-$SAN_K_DEFAULT}" \
       $OP_TESTS || true
     # shellcheck disable=SC2086
     step racecheck "$OUT/sanitizer.log" "${RACECHECK_TIMEOUT:-150}" \
       "$SAN" --tool racecheck --error-exitcode 1 --print-limit 20 \
-      "$PY" -m pytest -q -x -p no:cacheprovider -k "${RACECHECK_K:-$SAN_K_DEFAULT}" \
+      "$PY" -m pytest -o addopts= -q -x -p no:cacheprovider -k "${RACECHECK_K:-$SAN_K_DEFAULT}" \
       $SHARED_MEMORY_TESTS || true
   else
     echo "sanitizer skipped: compute-sanitizer '${SAN}', op tests '${OP_TESTS}'" | tee -a "$SUMMARY"

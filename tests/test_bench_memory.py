@@ -19,10 +19,16 @@ from model_helpers import single_thread  # noqa: E402
 _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
 
 
-def test_probe_counts_what_each_setting_keeps():
-    rows = {r["setting"]: r for r in probe_memory.main(
+@pytest.fixture(scope="module")
+def three_settings():
+    """The probe of the three settings at a tiny size, run once for the tests that read it."""
+    return {r["setting"]: r for r in probe_memory.main(
         ["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos", "authors:fp32",
          "torch_best:fp32", "efficient:fp32"])}
+
+
+def test_probe_counts_what_each_setting_keeps(three_settings):
+    rows = three_settings
     saved = {k: sum(r["saved_mb"].values()) for k, r in rows.items()}
     held = {k: sum(r["held_mb"].values()) for k, r in rows.items()}
     # Checkpointing keeps less than the authors' formulation; the efficient one less again.
@@ -58,10 +64,8 @@ def test_loss_curve_runs_nassd_train_both_ways(tmp_path):
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
 
 
-def test_probe_counts_the_arithmetic_of_each_setting():
-    rows = {r["setting"]: r for r in probe_memory.main(
-        ["--sizes", "64x48:1", "--planes", "8", "--tiny", "--combos", "authors:fp32",
-         "torch_best:fp32", "efficient:fp32"])}
+def test_probe_counts_the_arithmetic_of_each_setting(three_settings):
+    rows = three_settings
     context = {k: (r["tflop"]["forward"]["context"], r["tflop"]["backward"]["context"])
                for k, r in rows.items()}
     forward = context["authors"][0]

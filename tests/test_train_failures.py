@@ -1,7 +1,9 @@
 """Training as a separate process meets signals, kill -9 and a full disk, and loses nothing.
 
 Each test starts ``nassd train`` (or a resume) as a subprocess on the tiny model, acts on it by
-its PID at a chosen moment, and checks what is left in the run folder.
+its PID at a chosen moment, and checks what is left in the run folder. The runs around it that
+nothing acts on (the run to resume, the run after a kill) are made in this process: an
+interpreter's start costs seconds.
 """
 import os
 import signal
@@ -13,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from cli_helpers import write_tiny_config, write_tiny_data
+from cli_helpers import run_cli, write_tiny_config, write_tiny_data
 from nassd.training.checkpoint import load_checkpoint, step_checkpoints
 from nassd.runtime.logging_utils import read_csv_log
 
@@ -21,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "python"),
                                                     os.environ.get("PYTHONPATH", "")])}
 TRAIN = [sys.executable, "-m", "nassd.cli", "train", "--no-progress"]
+IN_PROCESS = TRAIN[3:]   # the same command line for run_cli
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +72,7 @@ def test_a_signal_saves_a_checkpoint_and_exits(data_dir, tmp_path, signum):
 def test_kill_during_the_log_rewrite_of_a_resume_loses_no_row(data_dir, tmp_path):
     run = tmp_path / "run"
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run, ckpt_every=1)
-    subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV, check=True,
-                   capture_output=True)
+    assert run_cli(*IN_PROCESS, "--config", config, "--steps", 2) == 0
     assert logged_steps(run) == 2
     # The resume drops the rows after its checkpoint by rewriting the log; it is killed inside
     # that rewrite, once rows are being written.
@@ -90,9 +92,7 @@ def test_kill_during_the_log_rewrite_of_a_resume_loses_no_row(data_dir, tmp_path
     os.kill(process.pid, signal.SIGKILL)
     process.communicate(timeout=60)
     assert [row["step"] for row in read_csv_log(run / "train_log.csv")] == [1, 2]
-    resumed = subprocess.run(TRAIN + ["--config", str(config), "--steps", "3", "--resume"],
-                             env=ENV, capture_output=True)
-    assert resumed.returncode == 0, resumed.stderr.decode()[-2000:]
+    assert run_cli(*IN_PROCESS, "--config", config, "--steps", 3, "--resume") == 0
     assert [row["step"] for row in read_csv_log(run / "train_log.csv")] == [1, 2, 3]
     assert sorted(p.name for p in run.iterdir() if p.name.startswith(".")) == []
 
@@ -121,7 +121,8 @@ def test_a_full_disk_names_the_checkpoint(data_dir, tmp_path):
 
 
 def test_a_second_run_into_a_held_folder_is_refused_and_a_dead_ones_lock_is_not(data_dir,
-                                                                                tmp_path):
+                                                                                tmp_path,
+                                                                                capsys):
     run = tmp_path / "run"
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, run)
     first = subprocess.Popen(TRAIN + ["--config", str(config), "--steps", "1000",
@@ -129,10 +130,9 @@ def test_a_second_run_into_a_held_folder_is_refused_and_a_dead_ones_lock_is_not(
                              env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         wait_for(lambda: logged_steps(run) >= 1, first)
-        second = subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV,
-                                capture_output=True)
-        err = second.stderr.decode()
-        assert second.returncode == 1, err[-2000:]
+        capsys.readouterr()
+        assert run_cli(*IN_PROCESS, "--config", config, "--steps", 2) == 1
+        err = capsys.readouterr().err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
         assert f"--out-dir {run} is in use by another training run (pid {first.pid} on " in err
         # The first run's folder is as it would be alone: its seed, its rows only.
@@ -144,8 +144,6 @@ def test_a_second_run_into_a_held_folder_is_refused_and_a_dead_ones_lock_is_not(
     # kill -9 leaves the lock file, but no process holds its lock: the next run goes ahead.
     assert (run / ".lock").read_text().startswith(f"pid {first.pid} ")
     rows = logged_steps(run)
-    third = subprocess.run(TRAIN + ["--config", str(config), "--steps", "2"], env=ENV,
-                           capture_output=True)
-    assert third.returncode == 0, third.stderr.decode()[-2000:]
+    assert run_cli(*IN_PROCESS, "--config", config, "--steps", 2) == 0
     assert logged_steps(run) == 2 and rows >= 1
     assert not (run / ".lock").exists()   # removed by the run that held it last

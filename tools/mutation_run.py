@@ -110,7 +110,8 @@ def _env() -> dict:
 def run_tests(tests: list[str], timeout: float) -> tuple[str, int | None, str, float]:
     """(outcome, return code, first failing test or last output line, seconds) of one pytest
     run; outcome "passed", "failed", "error" (collection/import) or "timeout"."""
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    cmd = [sys.executable, "-m", "pytest", "-o", "addopts=", "-x", "-q", "-p", "no:cacheprovider",
+           *tests]  # in order, in one process (no workers): -x stops at the first kill
     start = time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True,
