@@ -123,6 +123,8 @@ def main() -> None:
     parser.add_argument("--settle", type=float, default=30.0,
                         help="seconds between starting the load and the first loaded run "
                              "(the load average follows with a 1-minute time constant)")
+    parser.add_argument("--no-demo", action="store_true",
+                        help="time the tests only (e.g. --tests tests: the whole suite)")
     parser.add_argument("--step-threads", type=int, nargs="*", default=[],
                         help="also time one training step with each of these thread counts")
     parser.add_argument("--json", type=Path, help="write the rows here")
@@ -148,7 +150,8 @@ def main() -> None:
                     row = {"condition": condition, "policy": policy,
                            "environment": POLICIES[policy] or "(none: nassd decides)",
                            "loadavg_1min_before": round(os.getloadavg()[0], 2)}
-                    row.update(run_demo(policy, args.budget, data, work))
+                    if not args.no_demo:
+                        row.update(run_demo(policy, args.budget, data, work))
                     row.update(run_tests(policy, args.tests))
                     row["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
                     rows.append(row)
@@ -165,6 +168,8 @@ def main() -> None:
     quiet = {r["policy"]: r for r in rows if r["condition"] == "quiet"}
     for r in rows:
         base = quiet.get(r["policy"], {})
+        if "demo_steps" not in r:
+            continue
         r["steps_of_quiet"] = round(r["demo_steps"] / max(base.get("demo_steps", 0), 1), 3)
         if r.get("demo_train_s") and base.get("demo_train_s") and base["demo_steps"]:
             r["speed_of_quiet"] = round((r["demo_steps"] / r["demo_train_s"])
@@ -173,8 +178,9 @@ def main() -> None:
           f"{'of quiet':>8} {'speed':>6} {'demo s':>7} {'tests s':>8}")
     for r in rows:
         print(f"{r['policy']:8} {r['condition']:8} {r['loadavg_1min_before']:5.1f} "
-              f"{str(r['threads']):>7} {r['demo_steps']:6d} {r['steps_of_quiet']:8.0%} "
-              f"{r.get('speed_of_quiet', float('nan')):6.0%} {r['demo_seconds'] or 0:7.1f} "
+              f"{str(r.get('threads')):>7} {r.get('demo_steps', 0):6d} "
+              f"{r.get('steps_of_quiet', float('nan')):8.0%} "
+              f"{r.get('speed_of_quiet', float('nan')):6.0%} {r.get('demo_seconds') or 0:7.1f} "
               f"{r['tests_wall_s']:8.1f}")
     if args.json:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
@@ -182,7 +188,9 @@ def main() -> None:
         result = {"card": f"{CORES}-core CPU VM", "torch": torch.__version__, "commit": commit,
                   "command": "PYTHONPATH=.:python python bench/bench_cpu_threads.py "
                              f"--budget {args.budget:g} --load {args.load} --policies "
-                             f"{' '.join(args.policies)}"
+                             f"{' '.join(args.policies)}" + " --no-demo" * args.no_demo
+                             + "".join(f" --tests {' '.join(args.tests)}"
+                                       for _ in [0] if list(args.tests) != list(TESTS))
                              + "".join(f" --step-threads {' '.join(map(str, args.step_threads))}"
                                        for _ in args.step_threads[:1])
                              + f" --json {args.json}",
