@@ -309,3 +309,13 @@ def test_colmap_workspace_of_the_maps_colmaps_fusion_and_a_mesh(posed_photos, ch
     assert (dense / "preview.png").is_file()
     assert timings["mesh_faces"] == len(read_mesh_ply(out / "meshed-poisson.ply")[1]) > 0
     assert "mesh" in timings["seconds"] and (out / "mesh_preview.png").is_file()
+
+
+def test_images_that_differ_only_by_suffix_get_their_own_view_folders():
+    from pathlib import Path
+
+    names = ["a.jpg", "a.png", "b.jpg", "sub/c.JPG", "sub/c.png", "d.v2.png"]
+    folders = view_outputs.view_folder_names(names)
+    assert folders == [Path("a_jpg"), Path("a_png"), Path("b"), Path("sub/c_JPG"),
+                       Path("sub/c_png"), Path("d.v2")]
+    assert len(set(folders)) == len(names)

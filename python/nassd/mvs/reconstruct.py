@@ -43,7 +43,7 @@ from nassd.models.inference import run_model, to_device
 from nassd.mvs import colmap
 from nassd.mvs.colmap_route import run_colmap_stages
 from nassd.mvs.fusion import fuse_depth_maps
-from nassd.mvs.view_outputs import write_outputs
+from nassd.mvs.view_outputs import view_folder_names, write_outputs
 from nassd.pictures.cloud_preview import render_cloud_preview
 
 
@@ -127,8 +127,8 @@ def reconstruct(images: Path, out_dir: Path, net, config, device: torch.device, 
     views = colmap.read_colmap_model(model_dir, image_dir)
     # Checked before any view is written: "...png" is a name inside image_dir, but its folder
     # "views/.." is not inside views/.
-    view_dirs = [path_under(out_dir / "views", Path(name).with_suffix(""),
-                            f"{model_dir}: image {name!r}") for name in views.names]
+    view_dirs = [path_under(out_dir / "views", folder, f"{model_dir}: image {name!r}")
+                 for name, folder in zip(views.names, view_folder_names(list(views.names)))]
     print(f"{len(views)} of {len(names)} images registered, {len(views.points)} sparse points")
     lap("sfm")
 

@@ -24,6 +24,16 @@ from nassd.pictures.figures import (depth_panel, depth_range, map_figure, normal
                                     probability_panel, save_figure)
 
 
+def view_folder_names(names: list[str]) -> list[Path]:
+    """Each image's folder under ``views/``: its name without the suffix (``a.jpg`` -> ``a``),
+    or with the suffix's dot made ``_`` where images differ only by suffix (``a.jpg`` and
+    ``a.png`` -> ``a_jpg`` and ``a_png``), so that no two views write into one folder."""
+    stems = [Path(name).with_suffix("") for name in names]
+    clashing = {stem for stem in stems if stems.count(stem) > 1}
+    return [stem.with_name(f"{stem.name}_{Path(name).suffix.lstrip('.')}") if stem in clashing
+            else stem for name, stem in zip(names, stems)]
+
+
 def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
                   min_confidence: float = 0.0, fmt: str = "png", vrange=None,
                   unit: str = "m") -> dict[str, Path]:
