@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -97,7 +98,8 @@ def time_step(threads: int, work: Path) -> dict:
                            "6", "--json", str(out)], env=env, cwd=ROOT, capture_output=True,
                           text=True)
     if done.returncode != 0:
-        raise RuntimeError(f"bench_cpu_train.py failed with {threads} threads:\n{done.stderr[-2000:]}")
+        raise RuntimeError(f"bench_cpu_train.py failed with {threads} threads:\n"
+                           f"{done.stderr[-2000:]}")
     (row,) = json.loads(out.read_text())["rows"]
     return {"threads": threads, "step_ms": round(row["channels_last_3d_ms"], 1)}
 
@@ -167,9 +169,9 @@ def main() -> None:
     # share of the quiet steps the demo could reach if nothing but training took its time.
     quiet = {r["policy"]: r for r in rows if r["condition"] == "quiet"}
     for r in rows:
-        base = quiet.get(r["policy"], {})
-        if "demo_steps" not in r:
+        if "demo_steps" not in r:   # --no-demo
             continue
+        base = quiet.get(r["policy"], {})
         r["steps_of_quiet"] = round(r["demo_steps"] / max(base.get("demo_steps", 0), 1), 3)
         if r.get("demo_train_s") and base.get("demo_train_s") and base["demo_steps"]:
             r["speed_of_quiet"] = round((r["demo_steps"] / r["demo_train_s"])
@@ -187,13 +189,7 @@ def main() -> None:
                                 capture_output=True, text=True).stdout.strip()
         result = {"card": f"{CORES}-core CPU VM", "torch": torch.__version__, "commit": commit,
                   "command": "PYTHONPATH=.:python python bench/bench_cpu_threads.py "
-                             f"--budget {args.budget:g} --load {args.load} --policies "
-                             f"{' '.join(args.policies)}" + " --no-demo" * args.no_demo
-                             + "".join(f" --tests {' '.join(args.tests)}"
-                                       for _ in [0] if list(args.tests) != list(TESTS))
-                             + "".join(f" --step-threads {' '.join(map(str, args.step_threads))}"
-                                       for _ in args.step_threads[:1])
-                             + f" --json {args.json}",
+                             + shlex.join(sys.argv[1:]),
                   "quiet": "without the added busy processes; the machine's own background "
                            "load (other work) is in loadavg_1min_before/after",
                   "added_load": f"{args.load} x python -c 'while True: pass'",

@@ -230,6 +230,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
         train_start = time.perf_counter()
         result = train(apply_overrides(config, {"time_budget": budget}), progress=progress)
         train_seconds = time.perf_counter() - train_start
+        budget_stopped = result.stop_reason == "time budget"
         say(f"trained {result.step} steps")
         checkpoint, steps = result.checkpoint, result.step
         model, _ = model_from_checkpoint(load_checkpoint(checkpoint), ops=ops,
@@ -237,7 +238,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     else:
         checkpoint, steps = pretrained_path, int(pretrained_ckpt["step"])
         model, _ = model_from_checkpoint(pretrained_ckpt, ops=ops, path=checkpoint)
-        train_seconds = None
+        train_seconds, budget_stopped = None, False
     say("scoring the trained model, drawing its pictures")
     trained = evaluate_all(model.to(device), "trained", True, checkpoint, steps)
     say("drawing the diagnostics (viz/)")
@@ -268,8 +269,7 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
                                                             ("trained", trained))}
     rows = {f"{name}/trained": trained[name].rows for name in trained}
     seconds = time.perf_counter() - start
-    hint = (busy_hint(steps, train_seconds, seconds)
-            if pretrained is None and result.stop_reason == "time budget" else None)
+    hint = busy_hint(steps, train_seconds, seconds) if budget_stopped else None
     if hint:
         print(hint)
     facts = {"steps": steps, "seconds": seconds, "train_seconds": train_seconds,
