@@ -12,6 +12,10 @@
 # NASSD_REALISM passes --realism to `nassd synth` (default none: the data of the shipped model;
 # e.g. all, or lights,photometric). NASSD_COMMIT names the commit (default: git rev-parse --short
 # HEAD). The steps done within the time budget depend on the machine; the file records them.
+# Fine-tuning: NASSD_INIT_FROM=MODEL starts from the weights of MODEL (a checkpoint or an exported
+# model of this architecture, e.g. the shipped one) with a fresh optimizer, at NASSD_LR (default
+# 1e-3, halved every 3000 steps). NASSD_MODEL_OUT and NASSD_SCORE_JSON move the two outputs (e.g.
+# into WORK, for runs side by side). The data seed is 0 in every case.
 # Run again on the same WORK, the script continues the run from its latest checkpoint (exactly:
 # weights, optimizer, step, data order, RNG) for another SECONDS, then exports and scores the new
 # last checkpoint.
@@ -22,6 +26,9 @@ BUDGET=${2:-5700}
 DEMON=${NASSD_SAMPLE_DATA:-data/demon_samples}
 COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
 REALISM=${NASSD_REALISM:-none}
+LR=${NASSD_LR:-1e-3}
+MODEL_OUT=${NASSD_MODEL_OUT:-models/nassd_synthetic_bf16.pt}
+SCORE_JSON=${NASSD_SCORE_JSON:-bench/results/cpu-model.json}
 PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 nassd() { "$PY" -m nassd.cli "$@"; }
@@ -35,14 +42,15 @@ for kv in "${MODEL[@]}"; do SETS+=(--set "model.$kv"); done
   --width 320 --seed 0 --textures photo --realism "$REALISM" --workers "$(nproc)"
 RESUME=()
 compgen -G "$WORK/run/checkpoints/step_*.pt" > /dev/null && RESUME=(--resume)
+[ -n "${NASSD_INIT_FROM:-}" ] && RESUME+=(--init-from "$NASSD_INIT_FROM")
 # Crops of 128x160 keep the focal length of the 240x320 images (the model is run at 240x320);
-# lr 1e-3 halves every 3000 steps.
+# lr halves every 3000 steps.
 nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sources 2 \
-  --crop 128x160 --batch-size 2 --lr 1e-3 --set optim.schedule=step --set optim.step_size=3000 \
+  --crop 128x160 --batch-size 2 --lr "$LR" --set optim.schedule=step --set optim.step_size=3000 \
   --steps 20000 --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
   --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress ${RESUME[@]+"${RESUME[@]}"}
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
-mkdir -p models
-"$PY" -c "from nassd.training.compact_checkpoint import export_model as e; print(e('$CKPT', 'models/nassd_synthetic_bf16.pt', 'bf16', '$COMMIT'))"
-"$PY" bench/score_model.py models/nassd_synthetic_bf16.pt --data "synthetic=$WORK/data" \
-  --data "demon=$DEMON" --size 240x320 --json bench/results/cpu-model.json
+mkdir -p "$(dirname "$MODEL_OUT")"
+"$PY" -c "from nassd.training.compact_checkpoint import export_model as e; print(e('$CKPT', '$MODEL_OUT', 'bf16', '$COMMIT'))"
+"$PY" bench/score_model.py "$MODEL_OUT" --data "synthetic=$WORK/data" \
+  --data "demon=$DEMON" --size 240x320 --json "$SCORE_JSON"

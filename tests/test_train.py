@@ -2,9 +2,10 @@
 import pytest
 import torch
 
-from cli_helpers import (depth_in_millimetres, run_cli, tiny_config, write_tiny_config,
+from cli_helpers import (TINY_MODEL, depth_in_millimetres, run_cli, tiny_config, write_tiny_config,
                          write_tiny_data)
 from nassd.training.checkpoint import load_checkpoint
+from nassd.training.compact_checkpoint import export_model
 from nassd.runtime.logging_utils import read_csv_log
 from nassd.training.loop import NonFiniteLossError, train
 
@@ -67,6 +68,28 @@ def test_stage2_starts_from_stage1(data_dir, tmp_path):
     assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-4)
     with pytest.raises(ValueError, match="--init-from"):
         train(tiny_config(data_dir, tmp_path / "s2b", steps=1, **{"model.stage": 2}),
+              progress=False)
+
+
+def test_stage1_fine_tunes_from_an_exported_model(data_dir, tmp_path):
+    first = train(tiny_config(data_dir, tmp_path / "a", steps=2), progress=False)
+    exported = export_model(first.checkpoint, tmp_path / "model.pt", "bf16")
+    # lr 1e-30: Adam's step (about lr) is below every weight's precision, except for zeros, so the
+    # run ends at the exported (bf16-rounded) weights.
+    tuned = train(tiny_config(data_dir, tmp_path / "b", steps=1, init_from=str(exported),
+                              **{"optim.lr": 1e-30}), progress=False)
+    start = torch.load(exported, weights_only=True)["model"]
+    end = torch.load(tuned.checkpoint, weights_only=True)
+    floats = [k for k, v in start.items() if v.is_floating_point() and "running" not in k]
+    assert floats and end["step"] == 1
+    for key in floats:
+        assert end["model"][key].dtype == torch.float32
+        torch.testing.assert_close(end["model"][key], start[key].float(), rtol=0, atol=1e-20)
+    fresh = torch.load(first.checkpoint, weights_only=True)["model"]
+    assert any(not torch.equal(fresh[k], end["model"][k]) for k in floats)  # bf16 rounding
+    with pytest.raises(ValueError, match=r"--init-from .*model does not match"):
+        train(tiny_config(data_dir, tmp_path / "c", steps=1, init_from=str(exported),
+                          **{"model.feature_base": TINY_MODEL["feature_base"] * 2}),
               progress=False)
 
 

@@ -31,7 +31,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any setting, e.g. --set model.feature_base=16")
     parser.add_argument("--stage", type=int, choices=(1, 2), help="1: MVDNet; 2: + consistency")
-    parser.add_argument("--init-from", help="stage-1 checkpoint that initialises stage 2")
+    parser.add_argument("--init-from", help="checkpoint or exported model to start from: stage 2 takes its MVDNet "
+                        "(the stage-1 result), stage 1 every weight (fine-tuning)")
     parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
     parser.add_argument("--data-path", help="data set folder")
     parser.add_argument("--num-sources", type=int, help="source views per sample")

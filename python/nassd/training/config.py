@@ -121,7 +121,7 @@ class TrainConfig:
     cudnn_benchmark: Optional[bool] = None
     accumulate: int = 1                   # micro-batches per optimizer step
     sync_bn: bool = False                 # SyncBatchNorm under DDP (CUDA only)
-    init_from: Optional[str] = None       # stage-1 checkpoint that initialises stage 2
+    init_from: Optional[str] = None       # weights to start from: stage 2 its MVDNet, stage 1 all
     log_every: int = 10
     ckpt_every: int = 1000
     keep_last: int = 3

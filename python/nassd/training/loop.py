@@ -2,9 +2,10 @@
 
 Stage 1 trains MVDNet (depth + NNet normals) with ``L_z + λ_n L_n``, Adam 2e-4; stage 2 starts
 from a stage-1 checkpoint (``--init-from``), adds the consistency module and ``λ_c L_c``, and
-trains it with Adam 1e-4 (paper §4). ``torchrun --nproc_per_node N nassd train ...`` runs
-DistributedDataParallel; ``--batch-size`` is per process, so the global batch is
-``N * batch_size * accumulate``.
+trains it with Adam 1e-4 (paper §4); in stage 1, ``--init-from`` fine-tunes every weight of a
+trained model (a checkpoint or an exported one) with a fresh optimizer.
+``torchrun --nproc_per_node N nassd train ...`` runs DistributedDataParallel; ``--batch-size`` is
+per process, so the global batch is ``N * batch_size * accumulate``.
 
 A run folder holds ``config.yaml``, ``checkpoints/step_*.pt`` (the last K) and ``best.pt``,
 ``train_log.csv`` (+ ``val_log.csv``) and ``tensorboard/``, and ``.lock`` while a run holds it
@@ -112,14 +113,23 @@ def lr_factor(config: TrainConfig, step: int) -> float:
     return warmup
 
 
-def init_from_stage1(model: NASModel, path: str) -> None:
-    """Load MVDNet's weights from a (stage-1 or stage-2) checkpoint."""
+def init_weights(model: NASModel, path: str, stage: int) -> None:
+    """Start from the weights of a checkpoint or exported model (``--init-from``): stage 2 takes
+    its MVDNet (the part stage 2 freezes); stage 1 takes every weight of the configured model,
+    to fine-tune it (new data, a new learning rate) with a fresh optimizer at step 0. bf16 or
+    fp16 weights of an exported model are widened to the model's float32."""
     ckpt = load_checkpoint(path)
-    weights = {k[len("mvdnet."):]: v for k, v in ckpt["model"].items() if k.startswith("mvdnet.")}
+    target = model.mvdnet if stage == 2 else model
+    prefix = "mvdnet." if stage == 2 else ""
+    wanted = target.state_dict().keys()
+    # A stage-2 file holds the consistency module too: stage 1 leaves it out.
+    weights = {k[len(prefix):]: v for k, v in ckpt["model"].items()
+               if k.startswith(prefix) and k[len(prefix):] in wanted}
+    part = "MVDNet" if stage == 2 else "model"
     try:
-        model.mvdnet.load_state_dict(weights)
+        target.load_state_dict(weights)
     except RuntimeError as error:
-        raise ValueError(f"--init-from {path}: its MVDNet does not match the configured model "
+        raise ValueError(f"--init-from {path}: its {part} does not match the configured model "
                          f"({str(error).splitlines()[0]}); use the same model settings") from error
 
 
@@ -228,11 +238,11 @@ class _Trainer:
             print(f"building the model (stage {config.model.stage}, "
                   f"{config.model.num_planes} planes) on {self.device}", flush=True)
         self.model = build_model(config, self.device, self._checkpointing()).to(self.device)
-        if config.model.stage == 2 and ckpt is None:
-            if not config.init_from:
-                raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
-                                 "give the stage-1 checkpoint with --init-from")
-            init_from_stage1(self.model, config.init_from)
+        if config.model.stage == 2 and ckpt is None and not config.init_from:
+            raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
+                             "give the stage-1 checkpoint with --init-from")
+        if ckpt is None and config.init_from:  # a resumed run has its own weights
+            init_weights(self.model, config.init_from, config.model.stage)
         trainable = {id(p) for p in self.model.trainable_parameters()}
         for p in self.model.parameters():  # DDP must only wait for gradients that will come
             p.requires_grad_(id(p) in trainable)
