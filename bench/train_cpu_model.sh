@@ -15,7 +15,8 @@
 # Fine-tuning: NASSD_INIT_FROM=MODEL starts from the weights of MODEL (a checkpoint or an exported
 # model of this architecture, e.g. the shipped one) with a fresh optimizer, at NASSD_LR (default
 # 1e-3, halved every 3000 steps). NASSD_MODEL_OUT and NASSD_SCORE_JSON move the two outputs (e.g.
-# into WORK, for runs side by side). The data seed is 0 in every case.
+# into WORK, for runs side by side); NASSD_STEPS stops training at that step (default 20000) if
+# the time budget has not stopped it first. The data seed is 0 in every case.
 # Run again on the same WORK, the script continues the run from its latest checkpoint (exactly:
 # weights, optimizer, step, data order, RNG) for another SECONDS, then exports and scores the new
 # last checkpoint.
@@ -27,6 +28,7 @@ DEMON=${NASSD_SAMPLE_DATA:-data/demon_samples}
 COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
 REALISM=${NASSD_REALISM:-none}
 LR=${NASSD_LR:-1e-3}
+STEPS=${NASSD_STEPS:-20000}
 MODEL_OUT=${NASSD_MODEL_OUT:-models/nassd_synthetic_bf16.pt}
 SCORE_JSON=${NASSD_SCORE_JSON:-bench/results/cpu-model.json}
 PY=${PYTHON:-$(command -v python || command -v python3)}
@@ -47,7 +49,7 @@ compgen -G "$WORK/run/checkpoints/step_*.pt" > /dev/null && RESUME=(--resume)
 # lr halves every 3000 steps.
 nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sources 2 \
   --crop 128x160 --batch-size 2 --lr "$LR" --set optim.schedule=step --set optim.step_size=3000 \
-  --steps 20000 --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
+  --steps "$STEPS" --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
   --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress ${RESUME[@]+"${RESUME[@]}"}
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
 mkdir -p "$(dirname "$MODEL_OUT")"
