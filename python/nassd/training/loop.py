@@ -113,11 +113,12 @@ def lr_factor(config: TrainConfig, step: int) -> float:
     return warmup
 
 
-def init_weights(model: NASModel, path: str, stage: int) -> None:
+def init_weights(model: NASModel, path: str, stage: int) -> int:
     """Start from the weights of a checkpoint or exported model (``--init-from``): stage 2 takes
     its MVDNet (the part stage 2 freezes); stage 1 takes every weight of the configured model,
     to fine-tune it (new data, a new learning rate) with a fresh optimizer at step 0. bf16 or
-    fp16 weights of an exported model are widened to the model's float32."""
+    fp16 weights of an exported model are widened to the model's float32. Returns the step the
+    weights were trained to."""
     ckpt = load_checkpoint(path)
     target = model.mvdnet if stage == 2 else model
     prefix = "mvdnet." if stage == 2 else ""
@@ -131,6 +132,7 @@ def init_weights(model: NASModel, path: str, stage: int) -> None:
     except RuntimeError as error:
         raise ValueError(f"--init-from {path}: its {part} does not match the configured model "
                          f"({str(error).splitlines()[0]}); use the same model settings") from error
+    return int(ckpt["step"])
 
 
 def resolve_resume(config: TrainConfig, resume: str) -> tuple[TrainConfig, dict, Path]:
@@ -242,7 +244,10 @@ class _Trainer:
             raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
                              "give the stage-1 checkpoint with --init-from")
         if ckpt is None and config.init_from:  # a resumed run has its own weights
-            init_weights(self.model, config.init_from, config.model.stage)
+            trained = init_weights(self.model, config.init_from, config.model.stage)
+            if context.is_main:
+                part = "MVDNet" if config.model.stage == 2 else "weights"
+                print(f"{part} from {config.init_from} (trained {trained} steps)", flush=True)
         trainable = {id(p) for p in self.model.trainable_parameters()}
         for p in self.model.parameters():  # DDP must only wait for gradients that will come
             p.requires_grad_(id(p) in trainable)
