@@ -1,6 +1,9 @@
 """The package's floors (DESIGN.md §1): a module imports only from its own folder and from
 folders on lower floors, and no two modules import each other, directly or around a loop."""
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "python" / "nassd"
@@ -93,3 +96,15 @@ def test_command_modules_are_fronts():
         tree = ast.parse(path.read_text())
         assert not any(isinstance(n, ast.ClassDef) for n in tree.body), f"{path}: a class"
         assert len(path.read_text().splitlines()) <= 150, f"{path}: over 150 lines"
+
+
+def test_the_cli_starts_without_matplotlib():
+    """Figures load when a command draws one: every `nassd` start (and each CLI test's
+    interpreter) saves matplotlib's import, about a fifth of the start."""
+    code = ("import sys, nassd.cli, nassd.pictures; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(PACKAGE.parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True).stdout
+    assert out.strip() == "[]", out

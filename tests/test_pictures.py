@@ -12,9 +12,10 @@ from PIL import Image
 from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
 from nassd.data.synthetic.dataset import write_synthetic_dataset
 from nassd.pictures.figures import (DEPTH_CMAP, DPI, ERROR_CMAP, MASKED, PROBABILITY_CMAP,
-                                    depth_panel, error_panel, figure_caption, map_figure,
+                                    depth_panel, error_panel, map_figure,
                                     normal_colors, normal_legend, normal_panel, prediction_figure,
                                     probability_panel, save_figure, summary_figure)
+from nassd.pictures.figure_options import figure_caption
 from nassd.pictures.inside import (SLICE_COLUMNS, distributions_figure, nnet_slices_figure,
                                    offsets_figure, probability_row_figure)
 

@@ -19,6 +19,7 @@ from colmap_helpers import write_colmap_model
 from nassd.training.checkpoint import save_checkpoint
 from nassd.training.config import config_from_dict
 from nassd.mvs import view_outputs
+from nassd.pictures import figures
 from nassd.mvs.colmap import depth_range, is_pinhole_model, read_colmap_model, scene_depth_range
 from nassd.data.geometry import backproject
 from nassd.data.io import write_rgb
@@ -35,7 +36,8 @@ _single_thread = pytest.fixture(scope="module", autouse=True)(single_thread)
 
 def record_depth_bars(monkeypatch) -> list:
     """The (label, low, high) of the colour bar of every depth picture reconstruct saves."""
-    bars, save = [], view_outputs.save_figure
+    # write_outputs imports save_figure from figures when it draws (the CLI starts without it)
+    bars, save = [], figures.save_figure
 
     def recording_save(fig, path, fmt="png"):
         if path.name == "depth":
@@ -43,7 +45,7 @@ def record_depth_bars(monkeypatch) -> list:
             bars.append((bar.ax.get_ylabel(), bar.norm.vmin, bar.norm.vmax))
         return save(fig, path, fmt)
 
-    monkeypatch.setattr(view_outputs, "save_figure", recording_save)
+    monkeypatch.setattr(figures, "save_figure", recording_save)
     return bars
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from nassd.commands.options import add_run_options, size_argument
 from nassd.data.synthetic import TEXTURE_STYLES
-from nassd.pictures.figures import add_format_option
+from nassd.pictures.figure_options import add_format_option
 from nassd.training.demo import demo
 
 

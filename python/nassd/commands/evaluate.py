@@ -12,7 +12,7 @@ from nassd.commands.options import add_run_options, size_argument
 from nassd.evaluation import protocols
 from nassd.evaluation.evaluator import (evaluate_model, flatten, format_report, picture_writer,
                                         write_report)
-from nassd.pictures.figures import add_format_option, figure_caption
+from nassd.pictures.figure_options import add_format_option, figure_caption
 from nassd.runtime.user_errors import smaller_size_on_out_of_memory, writable_dir
 
 

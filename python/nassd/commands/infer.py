@@ -25,7 +25,7 @@ from nassd.models.inference import (FastInference, fast_inference, format_stage_
                                     run_model, to_device)
 from nassd.mvs.colmap import fit_size
 from nassd.mvs.view_outputs import write_outputs
-from nassd.pictures.figures import add_format_option
+from nassd.pictures.figure_options import add_format_option
 from nassd.runtime.distributed import choose_device
 from nassd.runtime.user_errors import smaller_size_on_out_of_memory, writable_dir
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint

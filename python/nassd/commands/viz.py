@@ -8,8 +8,7 @@ from pathlib import Path
 from nassd.commands.evaluate import parse_data_option
 from nassd.commands.options import add_run_options, size_argument
 from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
-from nassd.pictures.figures import add_format_option, figure_caption
-from nassd.pictures.inside import draw_all
+from nassd.pictures.figure_options import add_format_option, figure_caption
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.training.shipped import SHIPPED_MODEL_SIZE, checkpoint_or_shipped, sample_data
@@ -70,6 +69,7 @@ def run_viz(args: argparse.Namespace) -> int:
         raise ValueError(f"--index {args.index}: the data set has samples 0..{len(dataset) - 1}")
     caption = figure_caption(checkpoint, ckpt["step"],
                              describe_sample(dataset, args.index))
+    from nassd.pictures.inside import draw_all  # matplotlib: loaded only when drawing
     written = draw_all(model, dataset[args.index], args.out_dir, device, args.ops, args.pixel,
                        args.figure_format, caption)
     print("wrote " + ", ".join(str(p) for p in written))

@@ -40,7 +40,6 @@ from nassd.evaluation import protocols
 from nassd.evaluation.metrics import (DEPTH_KEYS, DISPARITY_KEYS, NORMAL_KEYS, depth_metrics,
                                       disparity_metrics, normal_angles, normal_metrics)
 from nassd.models.inference import run_model, to_device
-from nassd.pictures.figures import prediction_figure, save_figure
 
 REGIONS = {"planar": LABEL_PLANAR, "textureless": LABEL_TEXTURELESS}
 
@@ -150,6 +149,8 @@ def evaluate_model(model, dataset, device: torch.device, depth_range: tuple[floa
 def picture_writer(out_dir: Path, name: str, limit: int, fmt: str = "png", caption=None):
     """An ``on_prediction`` callback writing the first ``limit`` images' prediction figures,
     image ``i``'s titled ``caption(i)`` when given (its model and sample: figure_caption)."""
+    # matplotlib loads with the first writer, not with the CLI (figure_options.py)
+    from nassd.pictures.figures import prediction_figure, save_figure
 
     def draw(i: int, sample: dict, output) -> None:
         if i < limit:

@@ -20,8 +20,6 @@ import torch
 
 from nassd.data.geometry import backproject
 from nassd.data.ply import write_ply
-from nassd.pictures.figures import (depth_panel, depth_range, map_figure, normal_panel,
-                                    probability_panel, save_figure)
 
 
 def view_folder_names(names: list[str]) -> list[Path]:
@@ -42,6 +40,9 @@ def write_outputs(out_dir: Path, sample: dict, output, max_depth: float,
     The depth picture spans ``vrange`` (default: this view's depths), its colour bar in
     ``unit`` (the poses' unit: "m", or "SfM units" for a model of arbitrary scale).
     """
+    # matplotlib loads when a view is drawn, not with the CLI (figure_options.py)
+    from nassd.pictures.figures import (depth_panel, depth_range, map_figure, normal_panel,
+                                        probability_panel, save_figure)
     out_dir.mkdir(parents=True, exist_ok=True)
     depth = output.final_depth[0, 0].float().cpu().numpy()
     confidence = output.probability[0].float().amax(0).cpu().numpy()

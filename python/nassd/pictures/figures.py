@@ -6,7 +6,7 @@ model's input size, its pixels upscaled nearest-neighbour, and carries a colour 
 unit and colour-map name; normal maps carry a legend sphere instead. Pixels without a value
 (non-finite, or outside a mask) are drawn in ``MASKED`` grey, which is on none of the maps. A
 figure's title says which model and sample it shows where the caller knows
-(:func:`figure_caption`).
+(:func:`~nassd.pictures.figure_options.figure_caption`).
 """
 
 from __future__ import annotations
@@ -21,11 +21,12 @@ import torch
 from matplotlib.colors import FuncNorm, Normalize
 from matplotlib.figure import Figure
 
+from nassd.pictures.figure_options import FORMATS
+
 DEPTH_CMAP = "turbo_r"       # near = red, far = blue
 ERROR_CMAP = "magma"
 PROBABILITY_CMAP = "viridis"
 MASKED = (0.72, 0.72, 0.72)  # saturated maps have no grey; unit normals never give one (|2c-1|<1)
-FORMATS = ("png", "pdf", "svg")
 DPI = 100
 PANEL_INCHES = 3.0           # width of one map panel; 300 px at DPI
 
@@ -132,19 +133,6 @@ def depth_tick_label(depth: float) -> str:
     return "inf" if np.isinf(depth) else f"{depth:.3g}"
 
 
-def figure_caption(checkpoint=None, step: Optional[int] = None,
-                   sample: Optional[str] = None) -> Optional[str]:
-    """A figure's title saying what it shows, e.g. "model best.pt (step 2000) | sample
-    scene_00003, frame 0001" (the checkpoint's file name); None when nothing is known."""
-    parts = []
-    if checkpoint is not None:
-        parts.append(f"model {Path(checkpoint).name}"
-                     + ("" if step is None else f" (step {int(step)})"))
-    if sample:
-        parts.append(f"sample {sample}")
-    return " | ".join(parts) or None
-
-
 def add_caption(fig: Figure, caption: Optional[str]) -> Figure:
     """``caption`` as the figure's title (nothing without one)."""
     if caption:
@@ -244,7 +232,7 @@ def prediction_panels(axes: Sequence, sample: dict, output, vrange=None,
 
 def prediction_figure(sample: dict, output, vrange=None, caption: Optional[str] = None) -> Figure:
     """One image's inputs, prediction and errors (see :func:`prediction_panels`), titled
-    ``caption`` (:func:`figure_caption`)."""
+    ``caption`` (:func:`~nassd.pictures.figure_options.figure_caption`)."""
     height, width = sample["depth"].shape[-2:]
     fig, axes = panel_grid(2, 3, height / width)
     prediction_panels(axes.flat, sample, output, vrange)
@@ -260,7 +248,7 @@ METRIC_LABELS = {"abs_rel": "Abs Rel", "abs_diff": "Abs diff (m)", "rmse": "RMSE
 def summary_figure(sample: dict, before, after, metrics: dict[str, dict],
                    caption: Optional[str] = None) -> Figure:
     """Input, GT, the untrained (``before``) and trained (``after``) predictions, and a table,
-    titled ``caption`` (:func:`figure_caption`).
+    titled ``caption`` (:func:`~nassd.pictures.figure_options.figure_caption`).
 
     The depth maps share the GT's range; ``metrics`` is ``{column title: {key: value}}`` with
     keys of :data:`METRIC_LABELS`.
@@ -323,8 +311,3 @@ def save_figure(fig: Figure, path: str | Path, fmt: str = "png") -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return path
-
-
-def add_format_option(parser) -> None:
-    parser.add_argument("--figure-format", choices=FORMATS, default="png",
-                        help="file format of the figures (default png; pdf or svg for papers)")

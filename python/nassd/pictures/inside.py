@@ -15,7 +15,7 @@
   most :data:`SLICE_COLUMNS` slices a row.
 
 Every figure is titled with the model and the sample where the caller names them
-(``caption``, :func:`~nassd.pictures.figures.figure_caption`)."""
+(``caption``, :func:`~nassd.pictures.figure_options.figure_caption`)."""
 
 from __future__ import annotations
 
@@ -195,7 +195,7 @@ def draw_all(model, sample: dict, out_dir: Path, device: torch.device, ops: str,
              pixels: Optional[list[tuple[int, int]]] = None, fmt: str = "png",
              caption: Optional[str] = None) -> list[Path]:
     """Write the figures of the module docstring for one sample, each titled ``caption`` (the
-    model and the sample: :func:`~nassd.pictures.figures.figure_caption`); returns their
+    model and the sample: :func:`~nassd.pictures.figure_options.figure_caption`); returns their
     paths."""
 
     def save(fig: Figure, name: str) -> Path:

@@ -36,8 +36,7 @@ from nassd.data.synthetic import write_synthetic_dataset
 from nassd.evaluation.evaluator import (EvalReport, evaluate_model, format_table, picture_writer,
                                         write_report)
 from nassd.models.inference import run_model, to_device
-from nassd.pictures.figures import figure_caption, prediction_figure, save_figure, summary_figure
-from nassd.pictures.inside import draw_all
+from nassd.pictures.figure_options import figure_caption
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.training.config import TrainConfig, apply_overrides, config_from_dict
@@ -153,6 +152,10 @@ def demo(out_dir: Path, *, budget_seconds: float = 180.0, steps: int = 100000, s
     ``pretrained``: None trains a model; True scores the shipped model; a path scores that
     checkpoint or exported model.
     """
+    # matplotlib loads when the demo runs, not with the CLI (figure_options.py)
+    from nassd.pictures.figures import prediction_figure, save_figure, summary_figure
+    from nassd.pictures.inside import draw_all
+
     start = time.perf_counter()
 
     def say(what: str) -> None:  # a sign of life between the bars: what is being done, when
