@@ -9,7 +9,7 @@ from data_helpers import angle_degrees, mean_abs_error, warp_to_reference
 from sample_data import MVS_SCENE, SUN3D_SCENE
 from nassd.data.demon import DemonDataset
 from nassd.data.geometry import backproject
-from nassd.data.normal_files import nas_normal_path, write_nas_normal
+from nassd.data.normal_files import nas_normal_path, read_nas_normal, write_nas_normal
 from nassd.data.synthetic.dataset import write_synthetic_dataset
 
 SCENES = [MVS_SCENE, SUN3D_SCENE]
@@ -91,6 +91,26 @@ def test_nas_normals_of_either_sign_decode_facing_the_camera(synthetic, tmp_path
         decoded = DemonDataset([scene])[0]["normal"]
     assert (decoded[:, :5, :5] == 0).all()
     assert angle_degrees(decoded, exact)[5:, 5:].max() < 0.2
+
+
+def test_written_nas_normals_decode_to_themselves_both_ways(synthetic, tmp_path):
+    sample = DemonDataset([synthetic / "scene_00001"])[0]
+    exact, K = sample["normal"], sample["K"]
+    path = tmp_path / "0000_normal.npy"
+    write_nas_normal(path, exact)
+    # the release's encoding: its loader's 1 - 2 x is the normal
+    np.testing.assert_array_equal(np.load(path),
+                                  ((1 - exact.permute(1, 2, 0).numpy()) / 2).astype(np.float16))
+    size = tuple(exact.shape[1:])
+    camera = read_nas_normal(path, K, size)
+    nas = read_nas_normal(path, K, size, decoding="nas")
+    known = exact.norm(dim=0) > 0
+    assert known.float().mean() > 0.5
+    assert angle_degrees(camera, exact)[known].max() < 0.2
+    # NAS's loader also sets n_z = -|n_z|: where n_z < 0 already, it is the normal itself
+    away = known & (exact[2] < -0.05)
+    assert away.float().mean() > 0.5
+    torch.testing.assert_close(nas[:, away], exact[:, away], atol=2e-3, rtol=0)
 
 
 def test_num_sources_picks_the_best_views(synthetic):

@@ -1,7 +1,7 @@
 """Normal maps on disk in the format of the NAS release.
 
-NAS stores ``new_normals/<scene>/<NNNN>_normal.npy``: a (H, W, 3) float16 array of
-``(n + 1) / 2``, with no promise about the sign of n. The release extracts ``new_normals/``
+NAS stores ``new_normals/<scene>/<NNNN>_normal.npy``: a (H, W, 3) float16 array ``x`` whose
+normal is ``1 - 2 x`` (the release's loader decodes so), with no promise about the sign of n. The release extracts ``new_normals/``
 beside the split folders ``train/`` and ``test/`` (its loader reads ``./dataset/new_normals/``
 for scenes under ``./dataset/train/``); ``nassd synth`` writes it inside the data set root.
 Readers look in both places (:func:`nas_normal_dirs`). Decoding maps it to
@@ -50,10 +50,12 @@ def find_nas_normal(scene_dir: PathLike, frame: str) -> Path | None:
 
 
 def write_nas_normal(path: PathLike, normal: torch.Tensor) -> None:
-    """Write a (3, H, W) normal map (zeros for "no normal") as NAS's (H, W, 3) float16 (n+1)/2."""
+    """Write a (3, H, W) normal map (zeros for "no normal") as NAS's (H, W, 3) float16
+    ``(1 - n) / 2``: the release loader's ``1 - 2 x`` gives n back (``decoding="nas"``), and the
+    camera-facing decoding, blind to the sign, gives n too."""
     if normal.dim() != 3 or normal.shape[0] != 3:
         raise ValueError(f"{path}: normal must be (3, H, W), got {tuple(normal.shape)}")
-    encoded = ((normal.permute(1, 2, 0).cpu().numpy() + 1.0) / 2.0).astype(np.float16)
+    encoded = ((1.0 - normal.permute(1, 2, 0).cpu().numpy()) / 2.0).astype(np.float16)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     np.save(path, encoded)
 

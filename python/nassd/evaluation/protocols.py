@@ -22,8 +22,9 @@ set beside that paper's tables; each reports only the metrics its code computes:
   averaged over the batches.
 
 NAS's decoding expects the release's sign, ``1 - 2 x`` the normal; the files nassd writes
-(``nassd synth``, ``prepare-normals``) store ``(n + 1) / 2`` of the camera-facing normal, which
-that decoding reads as ``(-n_x, -n_y, -|n_z|)``, as NAS's own loader would.
+(``nassd synth``, ``prepare-normals``) store ``(1 - n) / 2`` of the camera-facing normal, so
+that decoding reads them as ``(n_x, n_y, -|n_z|)``, as NAS's own loader would: the normal
+itself except at grazing angles (``n_z > 0``).
 
 KITTI stays uncapped in every protocol: ``nas`` and ``psmnet`` score it by nassd's disparity
 rule (every valid pixel, D1 pooled as the devkit does). Angles and means are computed in
