@@ -15,8 +15,9 @@
 # Fine-tuning: NASSD_INIT_FROM=MODEL starts from the weights of MODEL (a checkpoint or an exported
 # model of this architecture, e.g. the shipped one) with a fresh optimizer, at NASSD_LR (default
 # 1e-3, halved every 3000 steps). NASSD_MODEL_OUT and NASSD_SCORE_JSON move the two outputs (e.g.
-# into WORK, for runs side by side); NASSD_STEPS stops training at that step (default 20000) if
-# the time budget has not stopped it first. The data seed is 0 in every case.
+# into WORK, for runs side by side; NASSD_SCORE_JSON set empty skips the scoring); NASSD_STEPS
+# stops training at that step (default 20000) if the time budget has not stopped it first. The
+# data seed is 0 in every case.
 # Run again on the same WORK, the script continues the run from its latest checkpoint (exactly:
 # weights, optimizer, step, data order, RNG) for another SECONDS, then exports and scores the new
 # last checkpoint.
@@ -30,7 +31,7 @@ REALISM=${NASSD_REALISM:-none}
 LR=${NASSD_LR:-1e-3}
 STEPS=${NASSD_STEPS:-20000}
 MODEL_OUT=${NASSD_MODEL_OUT:-models/nassd_synthetic_bf16.pt}
-SCORE_JSON=${NASSD_SCORE_JSON:-bench/results/cpu-model.json}
+SCORE_JSON=${NASSD_SCORE_JSON-bench/results/cpu-model.json}
 PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 nassd() { "$PY" -m nassd.cli "$@"; }
@@ -54,5 +55,5 @@ nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sour
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
 mkdir -p "$(dirname "$MODEL_OUT")"
 "$PY" -c "from nassd.training.compact_checkpoint import export_model as e; print(e('$CKPT', '$MODEL_OUT', 'bf16', '$COMMIT'))"
-"$PY" bench/score_model.py "$MODEL_OUT" --data "synthetic=$WORK/data" \
+[ -z "$SCORE_JSON" ] || "$PY" bench/score_model.py "$MODEL_OUT" --data "synthetic=$WORK/data" \
   --data "demon=$DEMON" --size 240x320 --json "$SCORE_JSON"
