@@ -7,9 +7,10 @@ and the metrics per data set and region of both.
         --json bench/results/cpu-model.json
 
 The untrained model is ``nassd.training.loop.build_model(config)``: its weights follow from the
-configuration's seed, as at step 0 of the run that trained the model. ``--against MODEL`` scores
-MODEL in its place (row "against"), e.g. the model a fine-tuning started from. A data set's name
-is its kind (synthetic, demon), optionally with a label after a dash: ``synthetic-realism=PATH``.
+configuration's seed, as at step 0 of the run that trained the model. ``--against LABEL=MODEL``
+(repeatable) scores MODEL too, in the row LABEL: e.g. the model a fine-tuning started from, or a
+run on other data. A data set's name is its kind (synthetic, demon), optionally with a label
+after a dash: ``synthetic-realism=PATH``. Each model's step and commit are in ``models``.
 """
 
 from __future__ import annotations
@@ -42,19 +43,25 @@ def main(argv=None) -> int:
     parser.add_argument("--data", action="append", required=True, metavar="NAME=PATH",
                         help="a DeMoN-layout data set (synthetic or demon), repeatable")
     parser.add_argument("--size", type=parse_size, default=(240, 320), help="HxW (default 240x320)")
-    parser.add_argument("--against", type=Path,
-                        help="a model to score in place of the untrained one")
+    parser.add_argument("--against", action="append", default=[], metavar="LABEL=MODEL",
+                        help="another model to score, in the row LABEL (repeatable)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     ckpt = load_checkpoint(args.model)
     trained, config = model_from_checkpoint(ckpt, path=args.model)
-    if args.against is None:
-        others = ("untrained", build_model(config))
-    else:
-        others = ("against", model_from_checkpoint(load_checkpoint(args.against),
-                                                   path=args.against)[0])
+    models = {"trained": trained, "untrained": build_model(config)}
+    about = {"trained": {"path": str(args.model), "step": int(ckpt["step"]),
+                         "commit": ckpt.get("commit")}}
+    for item in args.against:
+        label, sep, path = item.partition("=")
+        if not sep or not label or label in models:
+            raise SystemExit(f"--against must be LABEL=MODEL with a new label (not trained or "
+                             f"untrained), got {item!r}")
+        other = load_checkpoint(path)
+        models[label] = model_from_checkpoint(other, path=path)[0]
+        about[label] = {"path": path, "step": int(other["step"]), "commit": other.get("commit")}
     depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
     results = {}
     for item in args.data:
@@ -65,7 +72,7 @@ def main(argv=None) -> int:
                              f"demon, each name once, got {item!r}")
         dataset = ResizedDataset(build_dataset(kind, path, "test", None), tuple(args.size))
         results[name] = {}
-        for label, model in (("trained", trained), others):
+        for label, model in models.items():
             start = time.perf_counter()
             report = evaluate_model(model.to(device), dataset, device, depth_range,
                                     progress=False, batch_size=4)
@@ -73,7 +80,7 @@ def main(argv=None) -> int:
             print(f"{name} {label}: abs_rel {report.summary['all']['abs_rel']:.4f} "
                   f"({len(dataset)} images, {time.perf_counter() - start:.0f} s)")
     row = {"model": str(args.model), "step": int(ckpt["step"]), "commit": ckpt.get("commit"),
-           "against": None if args.against is None else str(args.against),
+           "models": about,
            "weights_dtype": ckpt.get("weights_dtype", "fp32"), "model_config": ckpt["config"]["model"],
            "size": list(args.size), "card": card_name(device), "torch": torch.__version__,
            "command": " ".join(["python", "bench/score_model.py",

@@ -16,29 +16,29 @@ sys.path.insert(0, str(REPO / "bench"))
 import score_model  # noqa: E402
 
 
-def test_scores_against_another_model_on_labelled_sets(tmp_path):
+def test_scores_against_other_models_on_labelled_sets(tmp_path):
     data = write_tiny_data(tmp_path / "data")
     config = tiny_config(data, tmp_path)
-    source = save_checkpoint({"step": 0, "config": config.to_dict(),
+    source = save_checkpoint({"step": 7, "config": config.to_dict(),
                               "model": build_model(config).state_dict()}, tmp_path / "fp32.pt")
-    exported = export_model(source, tmp_path / "bf16.pt", "bf16")
+    exported = export_model(source, tmp_path / "bf16.pt", "bf16", commit="abc1234")
     out = tmp_path / "score.json"
-    score_model.main([str(exported), "--against", str(source), "--data", f"synthetic={data}",
+    score_model.main([str(exported), "--against", f"start={source}", "--data", f"synthetic={data}",
                       "--data", f"synthetic-again={data}", "--size", "32x48", "--json", str(out)])
     row = json.loads(out.read_text())
-    assert row["against"] == str(source) and set(row["results"]) == {"synthetic", "synthetic-again"}
+    assert row["models"]["start"] == {"path": str(source), "step": 7, "commit": None}
+    assert row["models"]["trained"]["commit"] == "abc1234"
+    assert set(row["results"]) == {"synthetic", "synthetic-again"}
     first, again = row["results"]["synthetic"], row["results"]["synthetic-again"]
-    assert set(first) == {"trained", "against"}
+    assert set(first) == {"trained", "untrained", "start"}
     assert first["trained"]["all"]["abs_rel"] == again["trained"]["all"]["abs_rel"]
-    # the same weights, once rounded to bf16: close, and not the same numbers
-    trained, against = first["trained"]["all"]["abs_rel"], first["against"]["all"]["abs_rel"]
-    assert trained == pytest.approx(against, rel=0.05) and trained != against
-    untrained = tmp_path / "untrained.json"
-    score_model.main([str(exported), "--data", f"synthetic={data}", "--size", "32x48",
-                      "--json", str(untrained)])
-    assert set(json.loads(untrained.read_text())["results"]["synthetic"]) == {"trained",
-                                                                               "untrained"}
-    for bad in ("nyu=PATH", f"synthetic={data}"):
-        with pytest.raises(SystemExit, match="KIND=PATH"):
-            score_model.main([str(exported), "--data", f"synthetic={data}", "--data", bad,
+    # the same weights, once rounded to bf16: close, and not the same numbers; the untrained
+    # model of the configuration is those weights (the seed's), unrounded
+    trained, start = first["trained"]["all"]["abs_rel"], first["start"]["all"]["abs_rel"]
+    assert trained == pytest.approx(start, rel=0.05) and trained != start
+    assert first["untrained"]["all"]["abs_rel"] == pytest.approx(start, rel=1e-6)
+    for bad in (["--data", "nyu=PATH"], ["--data", f"synthetic={data}"],
+                ["--against", f"trained={source}"], ["--against", str(source)]):
+        with pytest.raises(SystemExit, match="KIND=PATH|LABEL=MODEL"):
+            score_model.main([str(exported), "--data", f"synthetic={data}", *bad,
                               "--json", str(out)])
