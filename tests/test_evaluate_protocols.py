@@ -11,6 +11,7 @@ and NAS's ScanNet pair lists. The expected numbers follow, line by line:
 - PSMNet ``main.py`` ``test`` (``disp_true < 192``, test batches of 8).
 """
 import json
+import re
 
 import numpy as np
 import pytest
@@ -423,6 +424,16 @@ def test_nas_scannet_pair_list(tmp_path):
     np.testing.assert_array_equal(dataset[2]["normal"].permute(1, 2, 0).numpy(),
                                   nas_decode(((1 - normal) / 2).astype(np.float16)))
     assert dataset.samples_with_normals == 1 and not dataset[0]["normal"].any()
+    # --require-normals: the two pairs of scene0707_00 have none, the first one's file is named
+    missing = tmp_path / "normals" / "test" / "scene0707_00" / "0010_normal.npy"
+    with pytest.raises(FileNotFoundError, match=f"2 of 3 samples have no normal file "
+                                                f"\\(the first: {re.escape(str(missing))}\\)"):
+        build_dataset("scannet", tmp_path, "test", require_normals=True)
+    missing.parent.mkdir()
+    for frame in ("0010", "0020"):
+        np.save(missing.with_name(f"{frame}_normal.npy"), ((1 - normal) / 2).astype(np.float16))
+    required = build_dataset("scannet", tmp_path, "test", require_normals=True)
+    assert required.samples_with_normals == 3
     (tmp_path / "new_orders" / "test" / "testnew_orders_v.list").write_text("./s 0010\n")
     with pytest.raises(ValueError, match="testnew_orders_v.list:1: expected './<scene>/'"):
         build_dataset("scannet", tmp_path, "test")

@@ -49,7 +49,7 @@ def build_dataset(name: str, path: str | Path, split: str = "train",
     :mod:`~nassd.data.scannet_pairs`);
     ``sceneflow`` the root holding ``frames_finalpass`` (``split`` selects ``TRAIN``/``TEST``);
     ``kitti`` the 2015 ``training`` folder. ``require_normals``: every sample must carry
-    normals (only the DeMoN-layout readers have any). Each data set's
+    normals (only the DeMoN-layout readers and the NAS release's ScanNet have any). Each data set's
     ``samples_with_normals`` says how many do. ``normal_decoding``: how normal files are decoded
     (:func:`~nassd.data.normal_files.read_nas_normal`).
     """
@@ -63,12 +63,12 @@ def build_dataset(name: str, path: str | Path, split: str = "train",
         return DemonDataset(demon_scenes(root, split), num_sources=num_sources,
                             transform=transform, require_normals=require_normals,
                             normal_decoding=normal_decoding)
-    if require_normals:
-        raise ValueError(f"--require-normals: data set {name!r} has no normal files "
-                         "(only the DeMoN layout carries normals)")
     if name == "scannet" and nas_pair_list_path(root, split).is_file():
         return NASScanNetDataset(root, split, transform=transform,
-                                 normal_decoding=normal_decoding)
+                                 normal_decoding=normal_decoding, require_normals=require_normals)
+    if require_normals:
+        raise ValueError(f"--require-normals: data set {name!r} has no normal files "
+                         "(only the DeMoN layout and the NAS release's ScanNet carry normals)")
     if name == "scannet":
         scenes = sorted(p for p in root.iterdir() if (p / "color").is_dir())
         if not scenes:

@@ -66,11 +66,13 @@ class NASScanNetDataset(torch.utils.data.Dataset):
         split: the split whose pair list and scene folder are read (``"test"``, ``"train"``).
         transform: called on each sample dict.
         normal_decoding: ``"camera"`` or ``"nas"`` (:func:`~nassd.data.normal_files.read_nas_normal`).
+        require_normals: make a pair whose reference has no normal file an error (the error
+            names how many lack one and where the first one's file was looked for).
     """
 
     def __init__(self, root: PathLike, split: str = "test",
                  transform: Callable[[dict], dict] | None = None,
-                 normal_decoding: str = "camera"):
+                 normal_decoding: str = "camera", require_normals: bool = False):
         if normal_decoding not in NORMAL_DECODINGS:
             raise ValueError(f"normal_decoding must be one of {', '.join(NORMAL_DECODINGS)}, "
                              f"got {normal_decoding!r}")
@@ -88,6 +90,11 @@ class NASScanNetDataset(torch.utils.data.Dataset):
                                  np.linalg.solve(poses[1], poses[0])))
         self.normal_files = [self.normal_path(d, f) for d, f, _, _ in self.samples]
         self.samples_with_normals = sum(p.is_file() for p in self.normal_files)
+        missing = [p for p in self.normal_files if not p.is_file()]
+        if require_normals and missing:
+            raise FileNotFoundError(f"{len(missing)} of {len(self.samples)} samples have no normal "
+                                    f"file (the first: {missing[0]}); every sample needs one "
+                                    "(--require-normals)")
 
     def normal_path(self, scene_dir: Path, frame: str) -> Path:
         """``<root>/normals/<split>/<scene>/<frame>_normal.npy``."""
