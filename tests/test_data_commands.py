@@ -1,9 +1,12 @@
 import argparse
+import shutil
 
 import numpy as np
+import pytest
 
 from data_helpers import angle_degrees, smooth_interior
 from nassd.commands.data import add_prepare_normals_parser, add_synth_parser
+from nassd.data.datasets import build_dataset
 from nassd.data.demon import DemonDataset
 from nassd.data.synthetic.dataset import write_synthetic_dataset
 
@@ -41,6 +44,29 @@ def test_synth_then_prepare_normals(tmp_path):
     interior = smooth_interior(sample["depth"], exact, window=5)
     assert interior.sum() > 1000
     assert angle_degrees(sample["normal"], exact)[interior].mean() < 1.0
+
+
+def run(*argv):
+    args = parser().parse_args([str(a) for a in argv])
+    args.func(args)
+
+
+def test_prepare_normals_on_a_folder_of_samples(tmp_path):
+    # data/demon_samples has scene folders and no train.txt / test.txt: the readers take every
+    # folder with a cam.txt, and so does prepare-normals
+    out = tmp_path / "data"
+    write_synthetic_dataset(out, num_scenes=2, views_per_scene=2, height=48, width=64, seed=3)
+    samples = tmp_path / "samples"
+    for scene in ("scene_00000", "scene_00001"):
+        shutil.copytree(out / scene, samples / scene)
+    (samples / "notes").mkdir()                       # no cam.txt: not a scene
+    run("prepare-normals", samples)
+    written = sorted(p.relative_to(samples).as_posix() for p in samples.rglob("*_normal.npy"))
+    assert written == [f"new_normals/scene_0000{s}/000{f}_normal.npy" for s in (0, 1)
+                       for f in (0, 1)]
+    assert build_dataset("demon", samples, "test", 1).samples_with_normals == 4
+    with pytest.raises(FileNotFoundError, match="no scene folders"):
+        run("prepare-normals", samples / "notes")
 
 
 def test_synth_photo_textures_match_the_library(tmp_path):

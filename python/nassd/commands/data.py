@@ -62,8 +62,9 @@ def add_prepare_normals_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``prepare-normals DATA_DIR [--window 7]``."""
     parser = subparsers.add_parser(
         "prepare-normals", help="compute ground-truth normals from depth (NAS format)",
-        description="For every frame of the scenes listed in DATA_DIR/train.txt and test.txt, "
-                    "fit normals to the depth map and write "
+        description="For every frame of the scenes listed in DATA_DIR/train.txt and test.txt "
+                    "(without them: of every sub-folder with a cam.txt), fit normals to the "
+                    "depth map and write "
                     "DATA_DIR/new_normals/<scene>/<NNNN>_normal.npy.")
     parser.add_argument("data_dir", type=Path, help="DeMoN-layout dataset root")
     parser.add_argument("--window", type=int, default=7, help="plane-fit window (default 7)")

@@ -1,7 +1,8 @@
 """Ground-truth normals for a DeMoN-layout data set, fitted to its depth maps (NAS's format).
 
 ``nassd prepare-normals DATA_DIR``: for every frame of the scenes listed in ``train.txt`` and
-``test.txt``, :func:`~nassd.data.normals.normals_from_depth` written as
+``test.txt`` (without either list: of every sub-folder holding a ``cam.txt``, as in a folder of
+samples such as ``data/demon_samples``), :func:`~nassd.data.normals.normals_from_depth` written as
 ``DATA_DIR/new_normals/<scene>/<NNNN>_normal.npy`` (:mod:`nassd.data.normal_files`).
 """
 from __future__ import annotations
@@ -25,8 +26,11 @@ def prepare_normals(data_dir: Path, window: int = 7, overwrite: bool = False,
     for split in ("train", "test"):
         if (data_dir / f"{split}.txt").is_file():
             scene_dirs += scene_list(data_dir, split)  # names that leave data_dir are refused
+    if not scene_dirs:  # a folder of samples, read as the data set readers read it
+        scene_dirs = [p for p in Path(data_dir).iterdir() if (p / "cam.txt").is_file()]
     if not scene_dirs:
-        raise FileNotFoundError(f"{data_dir}: no scenes in train.txt or test.txt")
+        raise FileNotFoundError(f"{data_dir}: no scenes in train.txt or test.txt, and no scene "
+                                "folders (with cam.txt)")
     written = 0
     for scene_dir in tqdm(sorted(set(scene_dirs)), desc="scenes", unit="scene",
                           disable=not progress):
