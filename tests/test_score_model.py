@@ -14,6 +14,7 @@ from nassd.training.loop import build_model
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 import score_model  # noqa: E402
+import score_table  # noqa: E402
 
 
 def test_scores_against_other_models_on_labelled_sets(tmp_path):
@@ -37,6 +38,12 @@ def test_scores_against_other_models_on_labelled_sets(tmp_path):
     trained, start = first["trained"]["all"]["abs_rel"], first["start"]["all"]["abs_rel"]
     assert trained == pytest.approx(start, rel=0.05) and trained != start
     assert first["untrained"]["all"]["abs_rel"] == pytest.approx(start, rel=1e-6)
+    # the table lists every data set and model of the file, with the file's numbers
+    lines = score_table.table(row).splitlines()
+    assert len(lines) == 2 + 2 * 3
+    start_row = next(line for line in lines if line.startswith("| synthetic-again (")
+                     and "| start (step 7) |" in line)
+    assert f"| {start:.3f} |" in start_row and start_row.count("|") == 2 + 1 + 7
     for bad in (["--data", "nyu=PATH"], ["--data", f"synthetic={data}"],
                 ["--against", f"trained={source}"], ["--against", str(source)]):
         with pytest.raises(SystemExit, match="KIND=PATH|LABEL=MODEL"):
