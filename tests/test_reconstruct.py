@@ -2,6 +2,7 @@
 with a COLMAP model of the true poses, and with SfM on photographed synthetic scenes, whose
 poses must match the ground truth."""
 import contextlib
+import functools
 import io
 import json
 import os
@@ -18,7 +19,7 @@ from model_helpers import single_thread
 from colmap_helpers import write_colmap_model
 from nassd.training.checkpoint import save_checkpoint
 from nassd.training.config import config_from_dict
-from nassd.mvs import view_outputs
+from nassd.mvs import colmap, view_outputs
 from nassd.pictures import figures
 from nassd.mvs.colmap import depth_range, is_pinhole_model, read_colmap_model, scene_depth_range
 from nassd.data.geometry import backproject
@@ -177,6 +178,9 @@ def sfm_run(checkpoint, tmp_path_factory):
     (root / "images" / "broken.jpg").write_text("not a photo")
     with pytest.MonkeyPatch.context() as monkeypatch, captured_output() as printed:
         bars = record_depth_bars(monkeypatch)
+        # one thread: COLMAP repeats a run only single-threaded (with the seed); on all cores
+        # a run now and then registered the images of one size only
+        monkeypatch.setattr(colmap, "run_sfm", functools.partial(colmap.run_sfm, threads=1))
         status = run_cli("reconstruct", root / "images", root / "out", "--checkpoint",
                          checkpoint, "--ops", "reference", "--device", "cpu", "--max-size", 160,
                          "--num-sources", 3, "--batch-size", 4, "--no-progress")
