@@ -17,7 +17,8 @@
 # 1e-3, halved every 3000 steps). NASSD_MODEL_OUT and NASSD_SCORE_JSON move the two outputs (e.g.
 # into WORK, for runs side by side; NASSD_SCORE_JSON set empty skips the scoring); NASSD_STEPS
 # stops training at that step (default 20000) if the time budget has not stopped it first. The
-# data seed is 0 in every case.
+# data seed is 0 in every case. NASSD_SCHEDULE=cosine (with NASSD_WARMUP steps of linear warm-up,
+# default 0) anneals the rate from NASSD_LR to 0 at NASSD_STEPS instead of halving it.
 # Run again on the same WORK, the script continues the run from its latest checkpoint (exactly:
 # weights, optimizer, step, data order, RNG) for another SECONDS, then exports and scores the new
 # last checkpoint.
@@ -30,6 +31,8 @@ COMMIT=${NASSD_COMMIT:-$(git rev-parse --short HEAD)}
 REALISM=${NASSD_REALISM:-none}
 LR=${NASSD_LR:-1e-3}
 STEPS=${NASSD_STEPS:-20000}
+SCHEDULE=${NASSD_SCHEDULE:-step}
+WARMUP=${NASSD_WARMUP:-0}
 MODEL_OUT=${NASSD_MODEL_OUT:-models/nassd_synthetic_bf16.pt}
 SCORE_JSON=${NASSD_SCORE_JSON-bench/results/cpu-model.json}
 PY=${PYTHON:-$(command -v python || command -v python3)}
@@ -47,9 +50,10 @@ RESUME=()
 compgen -G "$WORK/run/checkpoints/step_*.pt" > /dev/null && RESUME=(--resume)
 [ -n "${NASSD_INIT_FROM:-}" ] && RESUME+=(--init-from "$NASSD_INIT_FROM")
 # Crops of 128x160 keep the focal length of the 240x320 images (the model is run at 240x320);
-# lr halves every 3000 steps.
+# lr halves every 3000 steps (the "step" schedule).
 nassd train "${SETS[@]}" --dataset synthetic --data-path "$WORK/data" --num-sources 2 \
-  --crop 128x160 --batch-size 2 --lr "$LR" --set optim.schedule=step --set optim.step_size=3000 \
+  --crop 128x160 --batch-size 2 --lr "$LR" --set optim.schedule="$SCHEDULE" --set optim.step_size=3000 \
+  --set optim.warmup_steps="$WARMUP" \
   --steps "$STEPS" --time-budget "$BUDGET" --log-every 50 --ckpt-every 500 --keep-last 2 \
   --val-every 1000 --set val_samples=30 --seed 0 --device cpu --out-dir "$WORK/run" --no-progress ${RESUME[@]+"${RESUME[@]}"}
 CKPT=$(ls "$WORK"/run/checkpoints/step_*.pt | sort | tail -1)
