@@ -121,7 +121,11 @@ def test_cost_head_is_the_plain_classify(device, fresh_seed, train, chunking):
     for (name, a), b in zip(lean.state_dict().items(), plain.state_dict().values()):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10, msg=name)
     x = x.detach().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda t: cost_head(lean, t, torch.float64), (x,))
+    # On CUDA, cuDNN's conv3d backward sums in no fixed order: two backward passes may differ
+    # in the last bits, so reentrancy is held to a float64 rounding tolerance there.
+    nondet_tol = 1e-12 if x.is_cuda else 0.0
+    assert torch.autograd.gradcheck(lambda t: cost_head(lean, t, torch.float64), (x,),
+                                    nondet_tol=nondet_tol)
 
 
 @pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])

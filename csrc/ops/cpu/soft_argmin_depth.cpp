@@ -24,7 +24,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <bit>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -51,7 +51,12 @@ inline float exp_nonpositive(float x) {
   const int32_t ni = static_cast<int32_t>(n);
   const int32_t keep = ni >= -125 ? -1 : 0;  // exp(x) < 2^-125 is dropped (x < -86.6)
   const int32_t bits = ((ni < -126 ? -126 : ni) + 127) << 23;
-  return p * std::bit_cast<float>(bits & keep);
+  // memcpy, not C++20's std::bit_cast: torch 2.11's headers build as C++17. Compilers turn it into
+  // a register move, so the loop still vectorises.
+  const int32_t scale_bits = bits & keep;
+  float scale;
+  std::memcpy(&scale, &scale_bits, sizeof scale);
+  return p * scale;
 }
 inline double exp_nonpositive(double x) { return std::exp(x); }
 
