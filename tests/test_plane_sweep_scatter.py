@@ -46,20 +46,34 @@ def test_scatters_match_reference(monkeypatch, fresh_seed, mode, groups, per_pix
     low = dtype == torch.bfloat16
     want_inputs = [t.float() if low and i < 2 else t for i, t in enumerate(inputs)]
     want = src_gradient(reference.plane_sweep_volume, want_inputs, mode, groups, upstream)
+    if dtype == torch.float32:
+        # With sources 8x the reference and rotations to 0.3 rad, float32 projection puts samples
+        # 1e-3 px off (in the reference as in the kernels), which moves their bilinear weights by
+        # as much: no fixed tolerance separates that from a bug. Both are held to the float64
+        # gradient of the same inputs instead, the kernels to 3x the reference's own error.
+        exact = src_gradient(reference.plane_sweep_volume, [t.double() for t in inputs], mode,
+                             groups, upstream)
+        ref_error = float((want.double() - exact).abs().max())
+        bound = 3 * ref_error + TOL[dtype]["atol"]
     got = {}
     for scatter in SCATTERS:
         monkeypatch.setenv("NASSD_PLANE_SWEEP_SCATTER", scatter)
         got[scatter] = src_gradient(nassd_ext.plane_sweep_volume, inputs, mode, groups, upstream)
         assert got[scatter].dtype == dtype
-        torch.testing.assert_close(got[scatter].to(want.dtype), want, **TOL[dtype],
-                                   msg=lambda m: f"{scatter} scatter: {m}")
+        if dtype == torch.float32:
+            error = float((got[scatter].double() - exact).abs().max())
+            assert error <= bound, (f"{scatter} scatter: {error:.3g} from the float64 gradient, "
+                                    f"the float32 reference {ref_error:.3g}")
+        else:
+            torch.testing.assert_close(got[scatter].to(want.dtype), want, **TOL[dtype],
+                                       msg=lambda m: f"{scatter} scatter: {m}")
     # The same terms in another order: as close to each other as float rounding allows.
     torch.testing.assert_close(got["tiled"], got["atomic"], **TOL[dtype])
 
 
 def test_unknown_scatter_is_refused(monkeypatch):
     inputs = make_case(0, device="cuda")
-    upstream = torch.ones(2, 16, 7, 7, 13, dtype=torch.float64)
+    upstream = torch.ones(2, 16, 7, 7, 13, dtype=torch.float64, device="cuda")
     monkeypatch.setenv("NASSD_PLANE_SWEEP_SCATTER", "gather")
     with pytest.raises(RuntimeError, match="NASSD_PLANE_SWEEP_SCATTER must be 'atomic' or 'tiled'"):
         src_gradient(nassd_ext.plane_sweep_volume, inputs, "concat", 1, upstream)

@@ -145,9 +145,12 @@ def test_fresh_seed(device, reduce, fresh_seed):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("reduce", ["sum", "normalized_sum", "none"])
 @pytest.mark.parametrize("with_shared", [True, False])
-def test_channels_last_weights(device, dtype, reduce, with_shared, fresh_seed):
+def test_channels_last_weights(device, dtype, reduce, with_shared, fresh_seed, monkeypatch):
     """NHWC weights fold the slices into an NHWC batch: the same outputs and gradients, and each
     weight's gradient comes back in that weight's layout (no copy at accumulation)."""
+    # cuDNN picks other algorithms for NHWC; with TF32 (torch's default for cuDNN convolutions)
+    # the two layouts then round float32 products to 10 bits differently (1e-3 apart).
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     if torch.device(device).type == "cpu" and dtype == torch.float32:
         pytest.skip("oneDNN's channels-last weight gradients: no default CPU path takes them "
                     "(TrainConfig.channels_last keeps the 2D weights contiguous)")

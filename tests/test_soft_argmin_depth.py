@@ -178,7 +178,9 @@ class TestSoftArgminDepth:
             nassd_ext.soft_argmin_depth(cost, depths[:, :3], 4)
         with pytest.raises(ValueError, match="factor"):
             nassd_ext.soft_argmin_depth(cost, depths, 0)
-        for bad in (0.0, -1.0, float("nan")):
+        # Value checks read the tensor, so they run on CPU tensors only (a GPU read would stall
+        # the stream on every call: nassd_ext/_checks._reads_values).
+        for bad in ((0.0, -1.0, float("nan")) if cost.device.type == "cpu" else ()):
             planes = depths.clone()
             planes[1, 2] = bad
             for impl in (nassd_ext, reference):
