@@ -4,7 +4,10 @@ import torch
 
 from cli_helpers import (TINY_MODEL, depth_in_millimetres, run_cli, tiny_config, write_tiny_config,
                          write_tiny_data)
+from nassd.cli import build_parser
+from nassd.commands.train import config_from_args
 from nassd.training.checkpoint import load_checkpoint
+from nassd.training.config import TrainConfig
 from nassd.training.compact_checkpoint import export_model
 from nassd.runtime.logging_utils import read_csv_log
 from nassd.training.loop import NonFiniteLossError, train
@@ -91,6 +94,16 @@ def test_stage1_fine_tunes_from_an_exported_model(data_dir, tmp_path):
         train(tiny_config(data_dir, tmp_path / "c", steps=1, init_from=str(exported),
                           **{"model.feature_base": TINY_MODEL["feature_base"] * 2}),
               progress=False)
+    # The command takes the file's model settings where it gives none itself (the stage is its
+    # own): fine-tuning needs no --set model.* flags.
+    args = build_parser().parse_args(["train", "--init-from", str(exported), "--stage", "1",
+                                      "--set", "model.groups=2"])
+    model = config_from_args(args).to_dict()["model"]
+    saved = load_checkpoint(exported)["config"]["model"]
+    assert model["groups"] == 2 != saved["groups"]
+    assert model["feature_base"] == TINY_MODEL["feature_base"] != TrainConfig().model.feature_base
+    assert {k: v for k, v in model.items() if k != "groups"} == \
+        {k: v for k, v in saved.items() if k != "groups"}
 
 
 def test_cli_errors_name_the_problem(data_dir, tmp_path, capsys):

@@ -12,6 +12,7 @@ from pathlib import Path
 import yaml
 
 from nassd.commands.options import size_argument
+from nassd.training.checkpoint import load_checkpoint
 from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
                                    flat_settings, load_config, parse_set_option)
 from nassd.training.loop import train
@@ -32,7 +33,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                         help="override any setting, e.g. --set model.feature_base=16")
     parser.add_argument("--stage", type=int, choices=(1, 2), help="1: MVDNet; 2: + consistency")
     parser.add_argument("--init-from", help="checkpoint or exported model to start from: stage 2 takes its MVDNet "
-                        "(the stage-1 result), stage 1 every weight (fine-tuning)")
+                        "(the stage-1 result), stage 1 every weight (fine-tuning); the model "
+                        "settings not given otherwise are the file's")
     parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
     parser.add_argument("--data-path", help="data set folder")
     parser.add_argument("--num-sources", type=int, help="source views per sample")
@@ -121,15 +123,36 @@ def file_settings(path) -> dict:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Defaults <- --preset <- --config <- --set <- flags."""
+    """Defaults <- --preset <- the --init-from file's model <- --config <- --set <- flags."""
     config = load_config(args.config)
     if args.preset:  # where a configuration starts: the file's own settings go over it
         config = apply_overrides(apply_overrides(TrainConfig(), PRESETS[args.preset]),
                                  file_settings(args.config))
-    config = apply_overrides(config, dict(parse_set_option(s) for s in args.set))
+    sets = dict(parse_set_option(s) for s in args.set)
+    config = apply_overrides(config, sets)
     flags = {key: getattr(args, dest) for dest, key in FLAG_KEYS.items()}
     flags["data.crop"] = list(args.crop) if args.crop else None
-    return apply_overrides(config, flags)
+    config = apply_overrides(config, flags)
+    if config.init_from and Path(config.init_from).is_file():  # a missing file: train() says so
+        given = {*file_settings(args.config), *sets, *(k for k, v in flags.items() if v is not None)}
+        config = adopt_model_settings(config, config.init_from, given)
+    return config
+
+
+def adopt_model_settings(config: TrainConfig, path: str, given: set) -> TrainConfig:
+    """The architecture of the weights to start from, so that fine-tuning a model needs no
+    ``--set model.*`` flags: every model setting of the file's configuration that the command
+    did not give itself (the stage is the command's)."""
+    settings = load_checkpoint(path)["config"].get("model", {})
+    current = config.to_dict()["model"]
+    adopted = {f"model.{key}": value for key, value in settings.items()
+               if key in current and key != "stage" and f"model.{key}" not in given
+               and value != current[key]}
+    if adopted:
+        print(f"model settings from {path}: "
+              + ", ".join(f"{key[len('model.'):]}={value}" for key, value in adopted.items()),
+              flush=True)
+    return apply_overrides(config, adopted)
 
 
 def run_train(args: argparse.Namespace) -> int:
