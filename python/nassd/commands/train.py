@@ -1,7 +1,7 @@
 """``nassd train``: the command-line front of :func:`nassd.training.train`.
 
-Settings come from defaults, then ``--preset``, then ``--config`` (YAML), then
-``--set KEY=VALUE``, then the flags.
+Settings come from defaults, then ``--preset``, then the ``--init-from`` file's model settings,
+then ``--config`` (YAML), then ``--set KEY=VALUE``, then the flags.
 """
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ from pathlib import Path
 import yaml
 
 from nassd.commands.options import size_argument
-from nassd.training.checkpoint import load_checkpoint
 from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
                                    flat_settings, load_config, parse_set_option)
-from nassd.training.loop import train
+from nassd.training.loop import adopt_model_settings, train
 from nassd.training.presets import PRESETS
 
 
@@ -138,21 +137,6 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         config = adopt_model_settings(config, config.init_from, given)
     return config
 
-
-def adopt_model_settings(config: TrainConfig, path: str, given: set) -> TrainConfig:
-    """The architecture of the weights to start from, so that fine-tuning a model needs no
-    ``--set model.*`` flags: every model setting of the file's configuration that the command
-    did not give itself (the stage is the command's)."""
-    settings = load_checkpoint(path)["config"].get("model", {})
-    current = config.to_dict()["model"]
-    adopted = {f"model.{key}": value for key, value in settings.items()
-               if key in current and key != "stage" and f"model.{key}" not in given
-               and value != current[key]}
-    if adopted:
-        print(f"model settings from {path}: "
-              + ", ".join(f"{key[len('model.'):]}={value}" for key, value in adopted.items()),
-              flush=True)
-    return apply_overrides(config, adopted)
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -51,7 +51,8 @@ from nassd.training.checkpoint import (CheckpointError, CheckpointManager, captu
                                        latest_checkpoint, load_checkpoint,
                                        newest_intact_checkpoint, nonfinite_entry,
                                        restore_rng_state)
-from nassd.training.config import TrainConfig, config_from_dict, flat_settings, save_config
+from nassd.training.config import (TrainConfig, apply_overrides, config_from_dict, flat_settings,
+                                   save_config)
 from nassd.training.losses import NASLoss, depth_mask
 from nassd.training.memory_plan import plan_checkpointing
 from nassd.training.run_folder import locked_run_folder, run_folder_error
@@ -111,6 +112,22 @@ def lr_factor(config: TrainConfig, step: int) -> float:
     if config.optim.schedule == "step":
         return warmup * 0.5 ** (step // config.optim.step_size)
     return warmup
+
+
+def adopt_model_settings(config: TrainConfig, path: str, given: set) -> TrainConfig:
+    """The architecture of the weights to start from, so that fine-tuning a model needs no
+    ``--set model.*`` flags: every model setting of the file's configuration that the command
+    did not give itself (the stage is the command's)."""
+    settings = load_checkpoint(path)["config"].get("model", {})
+    current = config.to_dict()["model"]
+    adopted = {f"model.{key}": value for key, value in settings.items()
+               if key in current and key != "stage" and f"model.{key}" not in given
+               and value != current[key]}
+    if adopted:
+        print(f"model settings from {path}: "
+              + ", ".join(f"{key[len('model.'):]}={value}" for key, value in adopted.items()),
+              flush=True)
+    return apply_overrides(config, adopted)
 
 
 def init_weights(model: NASModel, path: str, stage: int) -> int:
