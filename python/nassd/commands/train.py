@@ -124,19 +124,18 @@ def file_settings(path) -> dict:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """Defaults <- --preset <- the --init-from file's model <- --config <- --set <- flags."""
     config = load_config(args.config)
+    from_file = file_settings(args.config)
     if args.preset:  # where a configuration starts: the file's own settings go over it
-        config = apply_overrides(apply_overrides(TrainConfig(), PRESETS[args.preset]),
-                                 file_settings(args.config))
+        config = apply_overrides(apply_overrides(TrainConfig(), PRESETS[args.preset]), from_file)
     sets = dict(parse_set_option(s) for s in args.set)
     config = apply_overrides(config, sets)
     flags = {key: getattr(args, dest) for dest, key in FLAG_KEYS.items()}
     flags["data.crop"] = list(args.crop) if args.crop else None
     config = apply_overrides(config, flags)
     if config.init_from and Path(config.init_from).is_file():  # a missing file: train() says so
-        given = {*file_settings(args.config), *sets, *(k for k, v in flags.items() if v is not None)}
+        given = {*from_file, *sets, *(k for k, v in flags.items() if v is not None)}
         config = adopt_model_settings(config, config.init_from, given)
     return config
-
 
 
 def run_train(args: argparse.Namespace) -> int:
