@@ -16,7 +16,7 @@
 # GM_LR (1e-3), GM_WARMUP (200), GM_WALL (seconds for the whole call, 570), GM_RESERVE
 # (seconds kept for export, 40), GM_DEVICE (cuda), GM_BUILD=0 (use the extension already built),
 # GM_RUNS ("plain realism"), GM_LOADERS (data loader processes per run, 7), GM_INIT (weights
-# to start from; default none: from scratch).
+# to start from; default none: from scratch), GM_STEPS (steps of every run; default: the probe's).
 set -uo pipefail
 START=$SECONDS
 cd "$(dirname "$0")/.."
@@ -84,29 +84,37 @@ for pid in "${PIDS[@]}"; do wait "$pid" || note "synth failed (pid $pid)"; done
   2>>"$OUT/build.log" || OPS=reference
 note "data + build: $((SECONDS - START)) s; ops $OPS"
 
-# Probe: 60 steps of every run side by side; the rate between steps 20 and 60 sets the steps.
+# Probe: 60 steps of every run side by side; the rate between steps 20 and 60 sets the steps
+# (GM_STEPS instead gives every run that many, e.g. to repeat a call's runs exactly).
 PROBE=60
-for run in "${RUNS[@]}"; do
-  rm -rf "$SCRATCH/probe_$run"
-  train "$run" "$SCRATCH/probe_$run" "$PROBE" 300 --ops "$OPS" >"$OUT/probe_$run.log" 2>&1 &
-  PIDS+=($!)
-done
-wait
 LEFT=$((WALL - (SECONDS - START) - RESERVE))
-for run in "${RUNS[@]}"; do
-  rate=$("$PY" - "$SCRATCH/probe_$run/train_log.csv" <<'EOF'
+if [ -n "${GM_STEPS:-}" ]; then
+  for run in "${RUNS[@]}"; do eval "STEPS_$run=$GM_STEPS"; done
+  note "every run: $GM_STEPS steps (GM_STEPS), or $LEFT s"
+else
+  for run in "${RUNS[@]}"; do
+    rm -rf "$SCRATCH/probe_$run"
+    train "$run" "$SCRATCH/probe_$run" "$PROBE" 300 --ops "$OPS" >"$OUT/probe_$run.log" 2>&1 &
+    PIDS+=($!)
+  done
+  wait
+  LEFT=$((WALL - (SECONDS - START) - RESERVE))
+  for run in "${RUNS[@]}"; do
+    rate=$("$PY" - "$SCRATCH/probe_$run/train_log.csv" <<'EOF'
 import csv, sys
 rows = list(csv.DictReader(open(sys.argv[1])))
 a, b = rows[0], rows[-1]  # steps 20 and 60
 print((float(b["elapsed_s"]) - float(a["elapsed_s"])) / (int(b["step"]) - int(a["step"])))
 EOF
-  ) || { note "probe of $run failed"; rate=1; }
-  # 15 s of start-up (loaders, cuDNN's search) before the first step; 5% kept to spare.
-  steps=$("$PY" -c "print(max(1, int(0.95 * ($LEFT - 15) / $rate)))")
-  eval "STEPS_$run=$steps"
-  note "$run: $rate s a step side by side; $steps steps in $LEFT s"
-done
+    ) || { note "probe of $run failed"; rate=1; }
+    # 15 s of start-up (loaders, cuDNN's search) before the first step; 5% kept to spare.
+    steps=$("$PY" -c "print(max(1, int(0.95 * ($LEFT - 15) / $rate)))")
+    eval "STEPS_$run=$steps"
+    note "$run: $rate s a step side by side; $steps steps in $LEFT s"
+  done
+fi
 cp "$SUMMARY" "$OUT/plan.txt"
+[ "$LEFT" -gt 30 ] || { note "$LEFT s left to train: GM_WALL is too short"; exit 1; }
 
 for run in "${RUNS[@]}"; do
   steps_var="STEPS_$run"

@@ -56,6 +56,21 @@ def test_shipped_model_is_better_than_untrained_on_new_photographic_scenes(tmp_p
     assert trained < 0.8 * untrained, (trained, untrained)
 
 
+def test_shipped_model_names_no_path_of_a_machine():
+    # The file travels with the package: its config may name folders of the recipe (relative to
+    # the repository), never an absolute path of the machine that trained it.
+    def strings(value):
+        if isinstance(value, dict):
+            return [s for v in value.values() for s in strings(v)]
+        if isinstance(value, (list, tuple)):
+            return [s for v in value for s in strings(v)]
+        return [value] if isinstance(value, str) else []
+
+    ckpt = load_checkpoint(SHIPPED)
+    found = strings({key: value for key, value in ckpt.items() if key != "model"})
+    assert found and not [s for s in found if Path(s).is_absolute() or s.startswith("~")], found
+
+
 def test_infer_runs_the_shipped_model_on_cpu(tmp_path):
     assert run_cli("infer", "--checkpoint", SHIPPED, "--scene", sample_scenes()[0], "--size",
                    "240x320", "--device", "cpu", "--out-dir", tmp_path) == 0
