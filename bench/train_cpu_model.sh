@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The small model that models/nassd_synthetic_bf16.pt holds until the GPU study ships its
-# full-width one (bench/study_drive.py ship): the architecture of `nassd demo` (DEMO_MODEL in
+# The first stage of the small model that models/nassd_synthetic_bf16.pt holds (the second:
+# GM_INIT=<this model> bash bench/gpu_model.sh, a fine-tune on a GPU; until the GPU study ships
+# its full-width one, bench/study_drive.py ship): the architecture of `nassd demo` (DEMO_MODEL in
 # python/nassd/training/demo.py: 32 planes from 0.5 m, feature_base 8), trained on the CPU on
 # photographic synthetic scenes, exported in bf16 and scored against its untrained self.
 #

@@ -8,8 +8,9 @@ from pathlib import Path
 from typing import Optional
 
 SHIPPED_MODEL_NAME = "nassd_synthetic_bf16.pt"
-# The image size the shipped model was trained at (bench/train_cpu_model.sh: 240x320 scenes,
-# crops that keep their focal length): the commands run it at about this size by default.
+# The image size the shipped model was trained at (bench/train_cpu_model.sh: crops of 240x320
+# scenes that keep their focal length; then bench/gpu_model.sh: whole 240x320 views): the
+# commands run it at about this size by default.
 SHIPPED_MODEL_SIZE = (240, 320)
 _PACKAGE = Path(__file__).resolve().parents[1]  # nassd/
 # The two DeMoN samples of a source tree (data/demon_samples): viz and evaluate's data when
