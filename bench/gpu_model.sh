@@ -38,6 +38,9 @@ LOADERS=${GM_LOADERS:-7}
 INIT=()
 [ -n "${GM_INIT:-}" ] && INIT=(--init-from "$GM_INIT")
 read -r -a RUNS <<< "${GM_RUNS:-plain realism}"
+for run in "${RUNS[@]}"; do
+  case "$run" in plain|realism) ;; *) echo "GM_RUNS: plain and/or realism, got '$run'" >&2; exit 2 ;; esac
+done
 SCRATCH=build/gpu_model
 mkdir -p "$SCRATCH"
 SUMMARY="$OUT/summary.txt"
