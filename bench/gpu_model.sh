@@ -88,7 +88,7 @@ for pid in "${PIDS[@]}"; do wait "$pid" || note "synth failed (pid $pid)"; done
 note "data + build: $((SECONDS - START)) s; ops $OPS"
 
 # Probe: 60 steps of every run side by side; the rate between steps 20 and 60 sets the steps
-# (GM_STEPS instead gives every run that many, e.g. to repeat a call's runs exactly).
+# (GM_STEPS instead gives every run that many, e.g. a call's step counts on another card).
 PROBE=60
 LEFT=$((WALL - (SECONDS - START) - RESERVE))
 if [ -n "${GM_STEPS:-}" ]; then
