@@ -39,14 +39,12 @@ SCORE_JSON=${NASSD_SCORE_JSON-bench/results/cpu-model.json}
 PY=${PYTHON:-$(command -v python || command -v python3)}
 export PYTHONPATH="$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 nassd() { "$PY" -m nassd.cli "$@"; }
-MODEL=(num_planes=32 mindepth=0.5 feature_channels=16 feature_base=8 "feature_blocks=[1,1,1,1]"
-       volume_channels=8 "context_widths=[16,16,16,16,16,16]" nnet_channels=8
-       "nnet_widths=[16,16,16,16,16,16]")
-# NASSD_MODEL_SETS: model settings over these, e.g. "feature_base=16 volume_channels=16" (a
-# wider model; the settings go into the exported file).
+source bench/_demo_model.sh
+# NASSD_MODEL_SETS: model settings over DEMO_MODEL's, e.g. "feature_base=16 volume_channels=16"
+# (a wider model; the settings go into the exported file).
 read -r -a EXTRA <<< "${NASSD_MODEL_SETS:-}"
-SETS=()
-for kv in "${MODEL[@]}" ${EXTRA[@]+"${EXTRA[@]}"}; do SETS+=(--set "model.$kv"); done
+SETS=("${DEMO_SETS[@]}")
+for kv in ${EXTRA[@]+"${EXTRA[@]}"}; do SETS+=(--set "model.$kv"); done
 
 [ -f "$WORK/data/train.txt" ] || nassd synth "$WORK/data" --scenes 300 --views 3 --height 240 \
   --width 320 --seed 0 --textures photo --realism "$REALISM" --workers "$(nproc)"
