@@ -17,7 +17,8 @@
 # GM_LR (1e-3), GM_WARMUP (200), GM_WALL (seconds for the whole call, 570), GM_RESERVE
 # (seconds kept for export, 40), GM_DEVICE (cuda), GM_BUILD=0 (use the extension already built),
 # GM_RUNS ("plain realism"), GM_LOADERS (data loader processes per run, 7), GM_INIT (weights
-# to start from; default none: from scratch), GM_STEPS (steps of every run; default: the probe's).
+# to start from; default none: from scratch), GM_STEPS (steps of every run; default: the probe's),
+# GM_AMP (mixed precision of the runs: none, the default, or bf16).
 set -uo pipefail
 START=$SECONDS
 cd "$(dirname "$0")/.."
@@ -36,6 +37,7 @@ WALL=${GM_WALL:-570}
 RESERVE=${GM_RESERVE:-40}
 DEVICE=${GM_DEVICE:-cuda}
 LOADERS=${GM_LOADERS:-7}
+AMP=${GM_AMP:-none}
 INIT=()
 [ -n "${GM_INIT:-}" ] && INIT=(--init-from "$GM_INIT")
 read -r -a RUNS <<< "${GM_RUNS:-plain realism}"
@@ -54,7 +56,7 @@ source bench/_demo_model.sh
 train() {
   local run=$1 dir=$2 steps=$3 budget=$4
   nassd train "${DEMO_SETS[@]}" --dataset synthetic --data-path "$SCRATCH/$run/data" --num-sources 2 \
-    --batch-size "$BATCH" --lr "$LR" --set optim.schedule=cosine --set optim.warmup_steps="$WARMUP" \
+    --batch-size "$BATCH" --amp "$AMP" --lr "$LR" --set optim.schedule=cosine --set optim.warmup_steps="$WARMUP" \
     --steps "$steps" --time-budget "$budget" --log-every 20 --ckpt-every 100000 --keep-last 1 \
     --val-every 100000 --seed 0 --device "$DEVICE" --workers "$LOADERS" --no-efficient \
     --no-checkpoint-activations --out-dir "$dir" --no-progress --ops "$OPS" ${INIT[@]+"${INIT[@]}"}
@@ -74,14 +76,14 @@ for run in "${RUNS[@]}"; do
   if [ -f "$SCRATCH/$run/data/train.txt" ]; then continue; fi
   nassd synth "$SCRATCH/$run/data" --scenes "$SCENES" --views 3 --height "${SIZE%x*}" \
     --width "${SIZE#*x}" --seed 0 --textures photo --realism "$(realism_of "$run")" \
-    --workers 6 >"$OUT/synth_$run.log" 2>&1 &
+    --workers $((12 / ${#RUNS[@]})) >"$OUT/synth_$run.log" 2>&1 &
   PIDS+=($!)
 done
 for pid in "${PIDS[@]}"; do wait "$pid" || note "synth failed (pid $pid)"; done
 [ -n "${BUILD_PID:-}" ] && wait "$BUILD_PID"
 "$PY" -c "import nassd_ext, sys; sys.exit(0 if nassd_ext.build_info()['loaded'] else 1)" \
   2>>"$OUT/build.log" || OPS=reference
-note "data + build: $((SECONDS - START)) s; ops $OPS"
+note "data + build: $((SECONDS - START)) s; ops $OPS; amp $AMP; batch $BATCH; lr $LR"
 
 # Probe: 60 steps of every run side by side; the rate between steps 20 and 60 sets the steps
 # (GM_STEPS instead gives every run that many, e.g. a call's step counts on another card).
@@ -97,6 +99,17 @@ else
     PIDS+=($!)
   done
   wait
+  # A probe that logged nothing under mixed precision is run again without it.
+  if [ "$AMP" != none ] && [ ! -f "$SCRATCH/probe_${RUNS[0]}/train_log.csv" ]; then
+    note "the probe under amp $AMP failed (probe_${RUNS[0]}.log): amp none"
+    AMP=none
+    for run in "${RUNS[@]}"; do
+      mv "$OUT/probe_$run.log" "$OUT/probe_${run}_amp.log"
+      rm -rf "$SCRATCH/probe_$run"
+      train "$run" "$SCRATCH/probe_$run" "$PROBE" 300 >"$OUT/probe_$run.log" 2>&1 &
+    done
+    wait
+  fi
   LEFT=$((WALL - (SECONDS - START) - RESERVE))
   for run in "${RUNS[@]}"; do
     rate=$("$PY" - "$SCRATCH/probe_$run/train_log.csv" <<'EOF'
