@@ -18,7 +18,9 @@
 # (seconds kept for export, 40), GM_DEVICE (cuda), GM_BUILD=0 (use the extension already built),
 # GM_RUNS ("plain realism"), GM_LOADERS (data loader processes per run, 7), GM_INIT (weights
 # to start from; default none: from scratch), GM_STEPS (steps of every run; default: the probe's),
-# GM_AMP (mixed precision of the runs: none, the default, or bf16).
+# GM_AMP (mixed precision of the runs: none, the default, or bf16), GM_EXTRA (scenes of seed 1
+# added to every run's training split, under data/extra; default 0: the held-out scenes are seed
+# 0's either way).
 set -uo pipefail
 START=$SECONDS
 cd "$(dirname "$0")/.."
@@ -71,15 +73,33 @@ if [ "${GM_BUILD:-1}" != 0 ]; then
      bash tools/dev_build.sh >"$OUT/build.log" 2>&1; echo "build rc=$?" >>"$OUT/build.log") &
   BUILD_PID=$!
 fi
+EXTRA=${GM_EXTRA:-0}
+JOBS_SYNTH=$((${#RUNS[@]} * (EXTRA > 0 ? 2 : 1)))
+# synth RUN FOLDER SCENES SEED: RUN's kind of data.
+synth() {
+  nassd synth "$2" --scenes "$3" --views 3 --height "${SIZE%x*}" --width "${SIZE#*x}" --seed "$4" \
+    --textures photo --realism "$(realism_of "$1")" --workers $((12 / JOBS_SYNTH))
+}
 PIDS=()
 for run in "${RUNS[@]}"; do
   if [ -f "$SCRATCH/$run/data/train.txt" ]; then continue; fi
-  nassd synth "$SCRATCH/$run/data" --scenes "$SCENES" --views 3 --height "${SIZE%x*}" \
-    --width "${SIZE#*x}" --seed 0 --textures photo --realism "$(realism_of "$run")" \
-    --workers $((12 / ${#RUNS[@]})) >"$OUT/synth_$run.log" 2>&1 &
+  synth "$run" "$SCRATCH/$run/data" "$SCENES" 0 >"$OUT/synth_$run.log" 2>&1 &
   PIDS+=($!)
+  if [ "$EXTRA" -gt 0 ]; then
+    synth "$run" "$SCRATCH/$run/extra" "$EXTRA" 1 >"$OUT/synth_${run}_extra.log" 2>&1 &
+    PIDS+=($!)
+  fi
 done
 for pid in "${PIDS[@]}"; do wait "$pid" || note "synth failed (pid $pid)"; done
+if [ "$EXTRA" -gt 0 ]; then
+  for run in "${RUNS[@]}"; do
+    [ -d "$SCRATCH/$run/extra" ] || continue
+    mv "$SCRATCH/$run/extra" "$SCRATCH/$run/data/extra"
+    cat "$SCRATCH/$run/data/extra/train.txt" "$SCRATCH/$run/data/extra/test.txt" \
+      | sed 's|^|extra/|' >>"$SCRATCH/$run/data/train.txt"
+    note "$run: $(wc -l <"$SCRATCH/$run/data/train.txt") training scenes (with $EXTRA of seed 1)"
+  done
+fi
 [ -n "${BUILD_PID:-}" ] && wait "$BUILD_PID"
 "$PY" -c "import nassd_ext, sys; sys.exit(0 if nassd_ext.build_info()['loaded'] else 1)" \
   2>>"$OUT/build.log" || OPS=reference
