@@ -13,6 +13,11 @@
 # logs.tar.gz (<run>.ckpt.pt: that checkpoint, to continue from; <run>_train_log.csv, <run>.log,
 # build.log, the synth and probe logs). Scoring is on the CPU afterwards (bench/score_model.py,
 # the same held-out scenes as the shipped model's).
+# The data and the build can take most of a call (467 s of 570 for two sets of 300 --realism
+# all scenes on an H100's 16 cores). They stay in build/ on a machine still warm: a second call
+# made at once, with GM_BUILD=0, trains for nearly all of its 570 s (the data is not made again).
+# It may start from the first call's last checkpoint (GM_INIT=build/gpu_model/<run>/run1/...,
+# after moving <run>/run to <run>/run1): bench/results/gpu-model/h100-eb3706b/commands.txt.
 # Switches (a CPU check runs it tiny): GM_SCENES (300), GM_SIZE (240x320), GM_BATCH (8),
 # GM_LR (1e-3), GM_WARMUP (200), GM_WALL (seconds for the whole call, 570), GM_RESERVE
 # (seconds kept for export, 40), GM_DEVICE (cuda), GM_BUILD=0 (use the extension already built),
