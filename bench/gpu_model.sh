@@ -63,7 +63,8 @@ source bench/_demo_model.sh
 train() {
   local run=$1 dir=$2 steps=$3 budget=$4
   nassd train "${DEMO_SETS[@]}" --dataset synthetic --data-path "$SCRATCH/$run/data" --num-sources 2 \
-    --batch-size "$BATCH" --amp "$AMP" --lr "$LR" --set optim.schedule=cosine --set optim.warmup_steps="$WARMUP" \
+    --batch-size "$BATCH" --amp "$AMP" --lr "$LR" --set optim.schedule=cosine \
+    --set optim.warmup_steps="$WARMUP" \
     --steps "$steps" --time-budget "$budget" --log-every 20 --ckpt-every 100000 --keep-last 1 \
     --val-every 100000 --seed 0 --device "$DEVICE" --workers "$LOADERS" --no-efficient \
     --no-checkpoint-activations --out-dir "$dir" --no-progress --ops "$OPS" ${INIT[@]+"${INIT[@]}"}
