@@ -377,6 +377,35 @@ def test_nas_model_stage2_refines_and_trains_only_the_consistency_module():
     assert stage1.stage == 1 and stage1(ref, src, K, T).refined_depth is None
 
 
+
+@pytest.mark.parametrize("efficient", [False, True])
+def test_nas_model_normals_only_trains_nnet_and_keeps_the_depth(efficient):
+    torch.manual_seed(13)
+    model = NASModel.build(num_planes=8, ops="reference", efficient=efficient,
+                           checkpoint=efficient, normals_only=True, **TINY)
+    full = NASModel.build(num_planes=8, ops="reference", efficient=efficient,
+                          checkpoint=efficient, **TINY)
+    full.load_state_dict(model.state_dict())
+    model.train()
+    assert not model.mvdnet.features.training and model.mvdnet.nnet.training
+    ref, src, K, T = random_inputs(2, 2, 36, 44)
+    out = model(ref, src, K, T)
+    # Eval-mode BatchNorm outside NNet: the depth is that of the whole model in eval mode.
+    with torch.no_grad():
+        expected = full.eval()(ref, src, K, T)
+    torch.testing.assert_close(out.depth, expected.depth)
+    torch.testing.assert_close(out.depth_init, expected.depth_init)
+    assert not out.depth.requires_grad and out.normal.requires_grad
+    out.normal.square().sum().backward()
+    nnet = {id(p) for p in model.mvdnet.nnet.parameters()}
+    assert {id(p) for p in model.trainable_parameters()} == nnet
+    assert all(p.grad is None for p in model.parameters() if id(p) not in nnet)
+    assert all(p.grad is not None for p in model.mvdnet.nnet.parameters())
+    with pytest.raises(ValueError, match="normals_only trains NNet of a stage-1 model"):
+        NASModel.build(stage=2, num_planes=8, ops="reference", normals_only=True, **TINY)
+    with pytest.raises(ValueError, match="normals_only"):
+        NASModel.build(num_planes=8, ops="reference", normals_only=True, with_nnet=False, **TINY)
+
 # --- errors ----------------------------------------------------------------------------------------
 def _bad(case):
     ref, src, K, T = random_inputs(1, 2, 32, 32)

@@ -106,6 +106,30 @@ def test_stage1_fine_tunes_from_an_exported_model(data_dir, tmp_path):
         {k: v for k, v in saved.items() if k != "groups"}
 
 
+
+def test_train_part_normals_moves_only_nnet(data_dir, tmp_path):
+    first = train(tiny_config(data_dir, tmp_path / "a", steps=2), progress=False)
+    tuned = train(tiny_config(data_dir, tmp_path / "b", steps=3, init_from=str(first.checkpoint),
+                              train_part="normals", **{"optim.lr": 1e-2}), progress=False)
+    start = torch.load(first.checkpoint, weights_only=True)["model"]
+    end = torch.load(tuned.checkpoint, weights_only=True)["model"]
+    nnet = [k for k in start if k.startswith("mvdnet.nnet.")]
+    rest = [k for k in start if k not in nnet]
+    assert nnet and rest
+    # BatchNorm statistics outside NNet stay too (eval mode); NNet's weights move.
+    assert all(torch.equal(start[k], end[k]) for k in rest)
+    assert any(not torch.equal(start[k], end[k]) for k in nnet)
+    args = build_parser().parse_args(["train", "--train-part", "normals"])
+    assert config_from_args(args).train_part == "normals"
+    with pytest.raises(ValueError, match="train_part=normals trains NNet on a trained"):
+        train(tiny_config(data_dir, tmp_path / "c", steps=1, train_part="normals"),
+              progress=False)
+    with pytest.raises(ValueError, match="train_part must be one of all, normals"):
+        tiny_config(data_dir, tmp_path / "d", train_part="depth").validate()
+    with pytest.raises(ValueError, match="train_part=normals trains NNet of a stage-1 model"):
+        tiny_config(data_dir, tmp_path / "e", train_part="normals",
+                    **{"model.stage": 2}).validate()
+
 def test_cli_errors_name_the_problem(data_dir, tmp_path, capsys):
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, tmp_path / "run")
     assert run_cli("train", "--config", config, "--data-path", tmp_path / "nowhere",

@@ -12,8 +12,9 @@ from pathlib import Path
 import yaml
 
 from nassd.commands.options import size_argument
-from nassd.training.config import (AMP_MODES, DATASETS, TrainConfig, apply_overrides,
-                                   flat_settings, load_config, parse_set_option)
+from nassd.training.config import (AMP_MODES, DATASETS, TRAIN_PARTS, TrainConfig,
+                                   apply_overrides, flat_settings, load_config,
+                                   parse_set_option)
 from nassd.training.loop import adopt_model_settings, train
 from nassd.training.presets import PRESETS
 
@@ -34,6 +35,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--init-from", help="checkpoint or exported model to start from: stage 2 takes its MVDNet "
                         "(the stage-1 result), stage 1 every weight (fine-tuning); the model "
                         "settings not given otherwise are the file's")
+    parser.add_argument("--train-part", choices=TRAIN_PARTS, help="stage 1: all (default) or "
+                        "normals (NNet alone; the --init-from model's depth stays as it was)")
     parser.add_argument("--dataset", choices=DATASETS, help="data set kind (default synthetic)")
     parser.add_argument("--data-path", help="data set folder")
     parser.add_argument("--num-sources", type=int, help="source views per sample")
@@ -85,7 +88,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
 
 # Flag (argparse dest) -> the setting it overrides.
 FLAG_KEYS = {
-    "stage": "model.stage", "init_from": "init_from", "dataset": "data.dataset",
+    "stage": "model.stage", "init_from": "init_from", "train_part": "train_part", "dataset": "data.dataset",
     "data_path": "data.path", "num_sources": "data.num_sources",
     "require_normals": "data.require_normals", "crop": "data.crop",
     "batch_size": "data.batch_size", "accumulate": "accumulate", "workers": "data.workers",

@@ -121,6 +121,8 @@ class MVDNet(nn.Module):
                              f"got {groups}")
         self.num_planes, self.mindepth = int(num_planes), float(mindepth)
         self.ops, self.checkpoint = ops, bool(checkpoint)
+        # Set by NASModel(normals_only=True): all but NNet run without gradients.
+        self.depth_frozen = False
         self.features = SPPFeatureExtractor(feature_channels, feature_base, feature_blocks)
         self.aggregation = CostAggregation(feature_channels, volume_channels, cost_mode, groups)
         self.context = ContextAggregation(feature_channels, context_widths, context_dilations)
@@ -176,10 +178,24 @@ class MVDNet(nn.Module):
             return_probability: also return the (B,D,H,W) plane distribution.
         """
         check_mvs_inputs(ref_image, src_images, K, src_T_ref, FEATURE_STRIDE)
-        B, S = src_images.shape[:2]
+        B = src_images.shape[0]
         geometry_dtype = torch.float64 if ref_image.dtype == torch.float64 else torch.float32
         K4 = scale_intrinsics(K.to(geometry_dtype), FEATURE_STRIDE)
         depths = self.plane_depths(B, ref_image.device, geometry_dtype)
+        grad = torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad and not self.depth_frozen):
+            depth_init, depth, probability, volume = self._depth(
+                ref_image, src_images, K4, src_T_ref, depths, return_probability)
+        normal = None
+        if self.nnet is not None:
+            normal = self.nnet(volume, depths, K4, out_factor=FEATURE_STRIDE)
+        return MVDNetOutput(depth_init=depth_init, depth=depth, normal=normal,
+                            probability=probability)
+
+    def _depth(self, ref_image, src_images, K4, src_T_ref, depths, return_probability):
+        """(depth_init, depth, probability, NNet's volume or None): all but NNet."""
+        S = src_images.shape[1]
+        geometry_dtype = depths.dtype
         ref_feat = self.features(ref_image)
         cost = volume = None
         for j in range(S):
@@ -203,8 +219,4 @@ class MVDNet(nn.Module):
         depth_init, _ = checkpointed(recompute, None, regress, cost)
         cost = self.context(cost, ref_feat)
         depth, probability = checkpointed(recompute, None, regress, cost, return_probability)
-        normal = None
-        if self.nnet is not None:
-            normal = self.nnet(volume, depths, K4, out_factor=FEATURE_STRIDE)
-        return MVDNetOutput(depth_init=depth_init, depth=depth, normal=normal,
-                            probability=probability)
+        return depth_init, depth, probability, volume

@@ -18,31 +18,42 @@ class NASModel(nn.Module):
     authors train the consistency module on a fixed MVDNet) followed by the consistency module,
     which fills ``refined_depth`` and ``refined_normal``; trained with L_c added.
 
+    ``normals_only`` (stage 1) trains NNet alone on a trained depth network: everything else
+    runs without gradients and in eval mode, so the depth outputs stay exactly those of the
+    weights it started from (in stage 1 the depth does not depend on NNet).
+
     Args:
         mvdnet: the depth/normal network (``with_nnet=True`` for stage 2).
         consistency: the consistency module, or None for stage 1.
         freeze_mvdnet: run MVDNet without gradients in stage 2 (default True).
+        normals_only: stage 1: train only NNet (default False).
     """
 
     def __init__(self, mvdnet: MVDNet, consistency: Optional[ConsistencyModule] = None,
-                 freeze_mvdnet: bool = True):
+                 freeze_mvdnet: bool = True, normals_only: bool = False):
         super().__init__()
         if consistency is not None and mvdnet.nnet is None:
             raise ValueError("the consistency module needs normals: build mvdnet with "
                              "with_nnet=True")
+        if normals_only and (consistency is not None or mvdnet.nnet is None):
+            raise ValueError("normals_only trains NNet of a stage-1 model: build it with "
+                             "stage=1 and with_nnet=True")
         self.mvdnet, self.consistency = mvdnet, consistency
         self.freeze_mvdnet = bool(freeze_mvdnet and consistency is not None)
+        self.normals_only = bool(normals_only)
+        mvdnet.depth_frozen = self.normals_only
 
     @classmethod
     def build(cls, stage: int = 1, consistency_base: int = 32, consistency_levels: int = 4,
-              with_image: bool = False, **mvdnet_kwargs) -> "NASModel":
+              with_image: bool = False, normals_only: bool = False,
+              **mvdnet_kwargs) -> "NASModel":
         """A model for ``stage`` 1 or 2 from MVDNet's keyword arguments."""
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
         mvdnet = MVDNet(**mvdnet_kwargs)
         consistency = (ConsistencyModule(mvdnet.max_depth, consistency_base, consistency_levels,
                                          with_image) if stage == 2 else None)
-        return cls(mvdnet, consistency)
+        return cls(mvdnet, consistency, normals_only=normals_only)
 
     @property
     def stage(self) -> int:
@@ -57,12 +68,16 @@ class NASModel(nn.Module):
 
     def train(self, mode: bool = True) -> "NASModel":
         super().train(mode)
-        if self.freeze_mvdnet:
+        if self.freeze_mvdnet or self.normals_only:
             self.mvdnet.eval()
+        if self.normals_only:
+            self.mvdnet.nnet.train(mode)
         return self
 
     def trainable_parameters(self):
         """The parameters the current stage trains."""
+        if self.normals_only:
+            return self.mvdnet.nnet.parameters()
         return (self.consistency if self.freeze_mvdnet else self).parameters()
 
     def forward(self, ref_image: torch.Tensor, src_images: torch.Tensor, K: torch.Tensor,

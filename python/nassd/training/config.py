@@ -22,6 +22,7 @@ from nassd.training.config_checks import check_ranges, check_types, coerce_setti
 DATASETS = ("synthetic", "demon", "scannet", "sceneflow", "kitti")
 AMP_MODES = ("none", "bf16", "fp16")
 SCHEDULES = ("constant", "cosine", "step")
+TRAIN_PARTS = ("all", "normals")
 # Adam learning rates of the two stages (NAS paper §4: stage 1 2e-4, stage 2 1e-4).
 STAGE_LR = {1: 2e-4, 2: 1e-4}
 
@@ -122,6 +123,9 @@ class TrainConfig:
     accumulate: int = 1                   # micro-batches per optimizer step
     sync_bn: bool = False                 # SyncBatchNorm under DDP (CUDA only)
     init_from: Optional[str] = None       # weights to start from: stage 2 its MVDNet, stage 1 all
+    # What stage 1 trains: "all", or "normals": NNet alone on the depth network of init_from,
+    # whose depth outputs then stay exactly as they were (NASModel(normals_only=True)).
+    train_part: str = "all"
     log_every: int = 10
     ckpt_every: int = 1000
     keep_last: int = 3
@@ -178,6 +182,11 @@ class TrainConfig:
              f"got {self.data.crop}"),
             (self.model.stage == 1 or self.model.with_nnet,
              "stage 2 needs normals: model.with_nnet must be true"),
+            (self.train_part in TRAIN_PARTS, f"train_part must be one of "
+             f"{', '.join(TRAIN_PARTS)}, got {self.train_part!r}"),
+            (self.train_part == "all" or (self.model.stage == 1 and self.model.with_nnet),
+             "train_part=normals trains NNet of a stage-1 model: it needs model.stage 1 and "
+             "model.with_nnet true"),
         ]
         for ok, message in checks:
             if not ok:

@@ -98,7 +98,7 @@ def build_model(config: TrainConfig, device="cpu", checkpoint: Optional[bool] = 
     default_checkpoint, efficient = config.memory(device)
     checkpoint = default_checkpoint if checkpoint is None else checkpoint
     model = NASModel.build(**config.model.build_kwargs(), ops=config.ops, checkpoint=checkpoint,
-                           efficient=efficient)
+                           efficient=efficient, normals_only=config.train_part == "normals")
     if config.channels_last_on(device):
         to_channels_last_3d(model)
     return model
@@ -229,6 +229,14 @@ class _Trainer:
         if context.is_main:
             print(f"{self.base.samples_with_normals} of {len(self.base)} training samples "
                   "carry normals")
+        if config.train_part == "normals" and self.base.samples_with_normals < len(self.base):
+            # A batch without normals would have no gradient at all.
+            raise ValueError(f"train_part=normals needs a normal map for every training sample: "
+                             f"{len(self.base) - self.base.samples_with_normals} of data set "
+                             f"{config.data.path} have none (nassd prepare-normals makes them)")
+        if config.train_part == "normals" and not config.init_from:
+            raise ValueError("train_part=normals trains NNet on a trained depth network: give "
+                             "the model with --init-from")
         dataset = AugmentedDataset(self.base, config.seed, config.data.crop,
                                    config.data.scale_range, config.data.jitter)
         per_step = config.data.batch_size * config.accumulate
