@@ -31,8 +31,7 @@ done
 import csv, sys
 from pathlib import Path
 work = Path(sys.argv[1])
-runs = {amp: list(csv.DictReader(open(next((work / amp).rglob("train_log.csv")))))
-        for amp in ("none", "bf16")}
+runs = {amp: list(csv.DictReader(open(work / amp / "train_log.csv"))) for amp in ("none", "bf16")}
 print(f"{'step':>5} {'normal fp32':>12} {'normal bf16':>12} {'depth fp32':>11} {'depth bf16':>11}")
 for a, b in zip(runs["none"], runs["bf16"]):
     print(f"{a['step']:>5} {float(a['normal']):12.4f} {float(b['normal']):12.4f} "

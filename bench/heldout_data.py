@@ -11,11 +11,9 @@ same files as the full data set's test scenes; OUT/test.txt names them (train.tx
 from __future__ import annotations
 
 import argparse
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from nassd.data.synthetic.dataset import _write_scene
+from nassd.data.synthetic.dataset import write_scenes
 from nassd.data.synthetic.realism import Realism
 
 
@@ -33,13 +31,8 @@ def main() -> None:
         parser.error(f"--test must be in 1..{args.scenes - 1}, got {args.test}")
     height, width = (int(v) for v in args.size.split("x"))
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = Realism.parse(args.realism)
-    jobs = [(out, k, args.seed, 3, height, width, "photo", realism)
-            for k in range(args.scenes - args.test, args.scenes)]
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max(1, args.workers), mp_context=context) as pool:
-        names = list(pool.map(_write_scene, *zip(*jobs)))
+    names = write_scenes(out, range(args.scenes - args.test, args.scenes), 3, height, width,
+                         args.seed, "photo", max(1, args.workers), Realism.parse(args.realism))
     (out / "train.txt").write_text("")
     (out / "test.txt").write_text("".join(f"{n}\n" for n in names))
     print(f"wrote the {len(names)} test scenes {names[0]}..{names[-1]} to {out}")

@@ -377,7 +377,6 @@ def test_nas_model_stage2_refines_and_trains_only_the_consistency_module():
     assert stage1.stage == 1 and stage1(ref, src, K, T).refined_depth is None
 
 
-
 @pytest.mark.parametrize("efficient", [False, True])
 def test_nas_model_normals_only_trains_nnet_and_keeps_the_depth(efficient):
     torch.manual_seed(13)
@@ -405,6 +404,7 @@ def test_nas_model_normals_only_trains_nnet_and_keeps_the_depth(efficient):
         NASModel.build(stage=2, num_planes=8, ops="reference", normals_only=True, **TINY)
     with pytest.raises(ValueError, match="normals_only"):
         NASModel.build(num_planes=8, ops="reference", normals_only=True, with_nnet=False, **TINY)
+
 
 # --- errors ----------------------------------------------------------------------------------------
 def _bad(case):

@@ -106,7 +106,6 @@ def test_stage1_fine_tunes_from_an_exported_model(data_dir, tmp_path):
         {k: v for k, v in saved.items() if k != "groups"}
 
 
-
 def test_train_part_normals_moves_only_nnet(data_dir, tmp_path):
     first = train(tiny_config(data_dir, tmp_path / "a", steps=2), progress=False)
     tuned = train(tiny_config(data_dir, tmp_path / "b", steps=3, init_from=str(first.checkpoint),
@@ -129,6 +128,7 @@ def test_train_part_normals_moves_only_nnet(data_dir, tmp_path):
     with pytest.raises(ValueError, match="train_part=normals trains NNet of a stage-1 model"):
         tiny_config(data_dir, tmp_path / "e", train_part="normals",
                     **{"model.stage": 2}).validate()
+
 
 def test_cli_errors_name_the_problem(data_dir, tmp_path, capsys):
     config = write_tiny_config(tmp_path / "tiny.yaml", data_dir, tmp_path / "run")

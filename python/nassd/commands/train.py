@@ -88,8 +88,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
 
 # Flag (argparse dest) -> the setting it overrides.
 FLAG_KEYS = {
-    "stage": "model.stage", "init_from": "init_from", "train_part": "train_part", "dataset": "data.dataset",
-    "data_path": "data.path", "num_sources": "data.num_sources",
+    "stage": "model.stage", "init_from": "init_from", "train_part": "train_part",
+    "dataset": "data.dataset", "data_path": "data.path", "num_sources": "data.num_sources",
     "require_normals": "data.require_normals", "crop": "data.crop",
     "batch_size": "data.batch_size", "accumulate": "accumulate", "workers": "data.workers",
     "planes": "model.num_planes", "mindepth": "model.mindepth", "lr": "optim.lr",

@@ -40,8 +40,7 @@ class NASModel(nn.Module):
                              "stage=1 and with_nnet=True")
         self.mvdnet, self.consistency = mvdnet, consistency
         self.freeze_mvdnet = bool(freeze_mvdnet and consistency is not None)
-        self.normals_only = bool(normals_only)
-        mvdnet.depth_frozen = self.normals_only
+        mvdnet.depth_frozen = bool(normals_only)
 
     @classmethod
     def build(cls, stage: int = 1, consistency_base: int = 32, consistency_levels: int = 4,
@@ -54,6 +53,11 @@ class NASModel(nn.Module):
         consistency = (ConsistencyModule(mvdnet.max_depth, consistency_base, consistency_levels,
                                          with_image) if stage == 2 else None)
         return cls(mvdnet, consistency, normals_only=normals_only)
+
+    @property
+    def normals_only(self) -> bool:
+        """Whether only NNet trains (the rest of MVDNet runs without gradients)."""
+        return self.mvdnet.depth_frozen
 
     @property
     def stage(self) -> int:

@@ -234,9 +234,6 @@ class _Trainer:
             raise ValueError(f"train_part=normals needs a normal map for every training sample: "
                              f"{len(self.base) - self.base.samples_with_normals} of data set "
                              f"{config.data.path} have none (nassd prepare-normals makes them)")
-        if config.train_part == "normals" and not config.init_from:
-            raise ValueError("train_part=normals trains NNet on a trained depth network: give "
-                             "the model with --init-from")
         dataset = AugmentedDataset(self.base, config.seed, config.data.crop,
                                    config.data.scale_range, config.data.jitter)
         per_step = config.data.batch_size * config.accumulate
@@ -265,9 +262,13 @@ class _Trainer:
             print(f"building the model (stage {config.model.stage}, "
                   f"{config.model.num_planes} planes) on {self.device}", flush=True)
         self.model = build_model(config, self.device, self._checkpointing()).to(self.device)
-        if config.model.stage == 2 and ckpt is None and not config.init_from:
-            raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
-                             "give the stage-1 checkpoint with --init-from")
+        if ckpt is None and not config.init_from:
+            if config.model.stage == 2:
+                raise ValueError("stage 2 trains the consistency module on a trained MVDNet: "
+                                 "give the stage-1 checkpoint with --init-from")
+            if config.train_part == "normals":
+                raise ValueError("train_part=normals trains NNet on a trained depth network: "
+                                 "give the model with --init-from")
         if ckpt is None and config.init_from:  # a resumed run has its own weights
             trained = init_weights(self.model, config.init_from, config.model.stage)
             if context.is_main:

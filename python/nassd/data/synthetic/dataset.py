@@ -193,6 +193,20 @@ def _write_scene(out_dir: Path, index: int, seed: int, views: int, height: int, 
     return name
 
 
+def write_scenes(out_dir: Path, indices, views: int, height: int, width: int, seed: int,
+                 textures: str, workers: int, realism: Realism) -> list[str]:
+    """Render scenes ``indices`` of ``seed`` into ``out_dir`` (created); their folder names.
+    Scene k depends only on (seed, k), so any subset gives the files of the whole set."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jobs = [(out_dir, k, seed, views, height, width, textures, realism) for k in indices]
+    if workers == 1:
+        return [_write_scene(*job) for job in jobs]
+    # spawn: a forked copy of a process holding torch's thread pools can deadlock
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context) as pool:
+        return list(pool.map(_write_scene, *zip(*jobs)))
+
+
 def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene: int = 3,
                             height: int = 480, width: int = 640, seed: int = 0,
                             test_fraction: float = 0.2, textures: str = "solid",
@@ -217,16 +231,8 @@ def write_synthetic_dataset(out_dir: PathLike, num_scenes: int, views_per_scene:
     if realism and textures != "photo":
         raise ValueError(f"realism ({realism}) needs textures='photo', got {textures!r}")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(out_dir, k, seed, views_per_scene, height, width, textures, realism)
-            for k in range(num_scenes)]
-    if workers == 1:
-        names = [_write_scene(*job) for job in jobs]
-    else:
-        # spawn: a forked copy of a process holding torch's thread pools can deadlock
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(workers, num_scenes), mp_context=context) as pool:
-            names = list(pool.map(_write_scene, *zip(*jobs)))
+    names = write_scenes(out_dir, range(num_scenes), views_per_scene, height, width, seed,
+                         textures, workers, realism)
     tests = min(max(1, round(num_scenes * test_fraction)), num_scenes - 1) if num_scenes > 1 else 1
     train = names[:num_scenes - tests] if num_scenes > 1 else names
     (out_dir / "train.txt").write_text("".join(f"{n}\n" for n in train))
