@@ -25,7 +25,8 @@
 # to start from; default none: from scratch), GM_STEPS (steps of every run; default: the probe's),
 # GM_AMP (mixed precision of the runs: none, the default, or bf16), GM_EXTRA (scenes of seed 1
 # added to every run's training split, under data/extra; default 0: the held-out scenes are seed
-# 0's either way).
+# 0's either way), GM_SETS (more `--set KEY=VALUE` of the architecture, space-separated, e.g.
+# model.num_planes=64).
 set -uo pipefail
 START=$SECONDS
 cd "$(dirname "$0")/.."
@@ -59,6 +60,8 @@ note() { echo "$*" | tee -a "$SUMMARY"; }
 nassd() { "$PY" -m nassd.cli "$@"; }
 realism_of() { [ "$1" = realism ] && echo all || echo none; }
 source bench/_demo_model.sh
+read -r -a EXTRA_SETS <<< "${GM_SETS:-}"
+for pair in ${EXTRA_SETS[@]+"${EXTRA_SETS[@]}"}; do DEMO_SETS+=(--set "$pair"); done
 # train RUN DIR STEPS BUDGET: one run of the recipe on RUN's data, with the kernels or not ($OPS).
 train() {
   local run=$1 dir=$2 steps=$3 budget=$4

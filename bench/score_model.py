@@ -11,6 +11,9 @@ configuration's seed, as at step 0 of the run that trained the model. ``--agains
 (repeatable) scores MODEL too, in the row LABEL: e.g. the model a fine-tuning started from, or a
 run on other data. A data set's name is its kind (synthetic, demon), optionally with a label
 after a dash: ``synthetic-realism=PATH``. Each model's step and commit are in ``models``.
+Every model is scored at the ground-truth depths of the first model's sweep range
+``[mindepth, D * mindepth]``, or up to ``--max-depth``: models of different plane counts
+compare on the same pixels. ``--no-untrained`` leaves out the untrained row (half the time).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 from nassd.training.config import parse_size
 from nassd.data.datasets import ResizedDataset, build_dataset
 from nassd.evaluation.evaluator import evaluate_model
+from nassd.evaluation.protocols import depth_range as protocol_range
 from nassd.training.loop import build_model
 
 
@@ -45,13 +49,19 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=parse_size, default=(240, 320), help="HxW (default 240x320)")
     parser.add_argument("--against", action="append", default=[], metavar="LABEL=MODEL",
                         help="another model to score, in the row LABEL (repeatable)")
+    parser.add_argument("--max-depth", type=float, default=None,
+                        help="score ground truth up to this depth (default: the sweep's end)")
+    parser.add_argument("--no-untrained", action="store_true",
+                        help="leave out the untrained model of the configuration")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     ckpt = load_checkpoint(args.model)
     trained, config = model_from_checkpoint(ckpt, path=args.model)
-    models = {"trained": trained, "untrained": build_model(config)}
+    models = {"trained": trained}
+    if not args.no_untrained:
+        models["untrained"] = build_model(config)
     about = {"trained": {"path": str(args.model), "step": int(ckpt["step"]),
                          "commit": ckpt.get("commit")}}
     for item in args.against:
@@ -62,7 +72,11 @@ def main(argv=None) -> int:
         other = load_checkpoint(path)
         models[label] = model_from_checkpoint(other, path=path)[0]
         about[label] = {"path": path, "step": int(other["step"]), "commit": other.get("commit")}
-    depth_range = (config.model.mindepth, config.model.mindepth * config.model.num_planes)
+    try:
+        depth_range = protocol_range("nassd", config.model.mindepth, config.model.num_planes,
+                                     args.max_depth)
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
     results = {}
     for item in args.data:
         name, sep, path = item.partition("=")
@@ -82,7 +96,8 @@ def main(argv=None) -> int:
     row = {"model": str(args.model), "step": int(ckpt["step"]), "commit": ckpt.get("commit"),
            "models": about,
            "weights_dtype": ckpt.get("weights_dtype", "fp32"), "model_config": ckpt["config"]["model"],
-           "size": list(args.size), "card": card_name(device), "torch": torch.__version__,
+           "size": list(args.size), "depth_range": list(depth_range), "card": card_name(device),
+           "torch": torch.__version__,
            "command": " ".join(["python", "bench/score_model.py",
                                *(sys.argv[1:] if argv is None else map(str, argv))]),
            "results": results}

@@ -49,3 +49,27 @@ def test_scores_against_other_models_on_labelled_sets(tmp_path):
         with pytest.raises(SystemExit, match="KIND=PATH|LABEL=MODEL"):
             score_model.main([str(exported), "--data", f"synthetic={data}", *bad,
                               "--json", str(out)])
+
+
+def test_max_depth_caps_the_scored_pixels_and_the_untrained_row_can_be_left_out(tmp_path):
+    data = write_tiny_data(tmp_path / "data")
+    config = tiny_config(data, tmp_path)
+    model = save_checkpoint({"step": 3, "config": config.to_dict(),
+                             "model": build_model(config).state_dict()}, tmp_path / "m.pt")
+    mindepth, planes = config.model.mindepth, config.model.num_planes
+    rows = {}
+    for cap in (None, mindepth * planes / 2):
+        out = tmp_path / f"score_{cap}.json"
+        flags = [] if cap is None else ["--max-depth", str(cap)]
+        score_model.main([str(model), "--data", f"synthetic={data}", "--size", "32x48",
+                          "--no-untrained", "--json", str(out), *flags])
+        rows[cap] = json.loads(out.read_text())
+    full, capped = rows[None], rows[mindepth * planes / 2]
+    assert full["depth_range"] == [mindepth, mindepth * planes]
+    assert capped["depth_range"] == [mindepth, mindepth * planes / 2]
+    assert set(full["results"]["synthetic"]) == {"trained"}
+    assert (full["results"]["synthetic"]["trained"]["all"]["abs_rel"]
+            != capped["results"]["synthetic"]["trained"]["all"]["abs_rel"])
+    with pytest.raises(SystemExit, match="--max-depth must exceed"):
+        score_model.main([str(model), "--data", f"synthetic={data}", "--max-depth",
+                          str(mindepth / 2), "--json", str(tmp_path / "bad.json")])
