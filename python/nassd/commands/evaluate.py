@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options, size_argument
+from nassd.commands.options import add_planes_option, add_run_options, size_argument
 from nassd.evaluation import protocols
 from nassd.evaluation.evaluator import (evaluate_model, flatten, format_report, picture_writer,
                                         write_report)
@@ -62,6 +62,7 @@ def add_evaluate_parser(subparsers) -> argparse.ArgumentParser:
                         help="write the prediction figures of the first N images of each data "
                              "set into OUT_DIR/pictures (default 0)")
     add_format_option(parser)
+    add_planes_option(parser)
     add_run_options(parser, fast=True)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_evaluate)
@@ -85,7 +86,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     checkpoint = checkpoint_or_shipped(args.checkpoint, "evaluate")
     device = choose_device(args.device)
     ckpt = load_checkpoint(checkpoint)
-    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=checkpoint)
+    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=checkpoint,
+                                          num_planes=args.planes)
     model.to(device)
     if args.fast:
         from nassd.models.inference import fast_inference
@@ -127,7 +129,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(checkpoint), "step": int(ckpt["step"]),
-        "depth_range": list(depth_range), "protocol": args.protocol,
+        "num_planes": config.model.num_planes, "depth_range": list(depth_range), "protocol": args.protocol,
         "depth_protocol": "sweep range" if args.max_depth is None and args.protocol != "dpsnet"
         else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options, size_argument
+from nassd.commands.options import add_planes_option, add_run_options, size_argument
 from nassd.data.datasets import network_size, resize_sample
 from nassd.data.user_scene import sample_from_files, sample_from_scene
 from nassd.models.inference import (FastInference, fast_inference, format_stage_times,
@@ -57,6 +57,7 @@ def add_infer_parser(subparsers) -> argparse.ArgumentParser:
                         help="leave points under this confidence out of points.ply")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_infer"), help="output folder")
     add_format_option(parser)
+    add_planes_option(parser)
     add_run_options(parser, fast=True)
     parser.set_defaults(func=run_infer)
     return parser
@@ -81,7 +82,7 @@ def run_infer(args: argparse.Namespace) -> int:
     sample = resize_sample(sample, network_size(height, width, max_size=size))
     device = choose_device(args.device)
     model, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
-                                          path=checkpoint)
+                                          path=checkpoint, num_planes=args.planes)
     model.to(device)
     batch = to_device({k: v[None] for k, v in sample.items()}, device)
     if args.fast:

@@ -1,5 +1,5 @@
 """What the commands share: the options of running a model (where, with which ops, in which
-precision) and the size argument."""
+precision, with how many depth planes) and the size argument."""
 from __future__ import annotations
 
 import argparse
@@ -13,6 +13,27 @@ def size_argument(text: str) -> tuple[int, int]:
         return parse_size(text)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def planes_argument(text: str) -> int:
+    """``--planes`` as an argparse type: a whole number of depth planes, at least 2."""
+    try:
+        planes = int(text)
+    except ValueError:
+        planes = 0
+    if planes < 2:
+        raise argparse.ArgumentTypeError(f"expected a whole number of depth planes >= 2, "
+                                         f"got {text!r}")
+    return planes
+
+
+def add_planes_option(parser: argparse.ArgumentParser) -> None:
+    """``--planes``: run a trained model with another number of depth planes."""
+    parser.add_argument("--planes", type=planes_argument,
+                        help="depth planes to sweep (default: as many as the model was trained "
+                             "with). The weights do not depend on the count: the nearest plane "
+                             "stays, the sweep reaches mindepth x PLANES in finer steps of "
+                             "inverse depth, at a cost that grows with the count")
 
 
 def add_run_options(parser: argparse.ArgumentParser, *, amp: bool = True,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nassd.commands.options import add_run_options, size_argument
+from nassd.commands.options import add_planes_option, add_run_options, size_argument
 from nassd.mvs.reconstruct import reconstruct
 from nassd.runtime.distributed import choose_device
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
@@ -52,6 +52,7 @@ def add_reconstruct_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--mesh", action="store_true",
                         help="Poisson mesh of the fused cloud (COLMAP's with --colmap-workspace) "
                              "into OUT_DIR/meshed-poisson.ply, with mesh_preview.png")
+    add_planes_option(parser)
     add_run_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="SfM's random seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -65,7 +66,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     checkpoint = checkpoint_or_shipped(args.checkpoint, "reconstruct")
     max_size = args.max_size or (640 if args.checkpoint else max(SHIPPED_MODEL_SIZE))
     net, config = model_from_checkpoint(load_checkpoint(checkpoint), ops=args.ops,
-                                        path=checkpoint)
+                                        path=checkpoint, num_planes=args.planes)
     reconstruct(args.images, args.out_dir, net.to(device), config, device,
                 colmap_model=args.colmap, matcher=args.matcher, camera_model=args.camera_model,
                 num_sources=args.num_sources, size=args.size, max_size=max_size,

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from nassd.commands.evaluate import parse_data_option
-from nassd.commands.options import add_run_options, size_argument
+from nassd.commands.options import add_planes_option, add_run_options, size_argument
 from nassd.data.datasets import ResizedDataset, build_dataset, describe_sample
 from nassd.pictures.figure_options import add_format_option, figure_caption
 from nassd.runtime.distributed import choose_device
@@ -44,6 +44,7 @@ def add_viz_parser(subparsers) -> argparse.ArgumentParser:
                         help="U,V pixel for a distribution plot (repeatable)")
     parser.add_argument("--out-dir", type=Path, default=Path("nassd_viz"), help="output folder")
     add_format_option(parser)
+    add_planes_option(parser)
     add_run_options(parser, amp=False)
     parser.set_defaults(func=run_viz)
     return parser
@@ -53,7 +54,8 @@ def run_viz(args: argparse.Namespace) -> int:
     device = choose_device(args.device)
     checkpoint = checkpoint_or_shipped(args.checkpoint, "viz")
     ckpt = load_checkpoint(checkpoint)
-    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=checkpoint)
+    model, config = model_from_checkpoint(ckpt, ops=args.ops, path=checkpoint,
+                                          num_planes=args.planes)
     model.to(device)
     size = args.size
     if args.checkpoint is None:

@@ -252,12 +252,22 @@ def newest_intact_checkpoint(directory: str | Path) -> tuple[Path, dict]:
 
 
 def model_from_checkpoint(ckpt: dict, ops: str = "fused", checkpoint_activations: bool = False,
-                          path: str | Path = "checkpoint"):
-    """The NASModel a checkpoint describes, with its weights loaded, in eval mode."""
+                          path: str | Path = "checkpoint", num_planes: Optional[int] = None):
+    """The NASModel a checkpoint describes, with its weights loaded, in eval mode.
+
+    ``num_planes`` sweeps another number of depth planes D than the model was trained with. No
+    weight depends on D (the 3D convolutions slide along it, soft-argmin sums over it), so the
+    same weights run. Plane k sits at depth mindepth D / k (k = 0..D-1, plane 0 at infinity):
+    a larger D keeps the nearest plane near mindepth, moves the farthest finite one out to
+    mindepth D and makes the step in inverse depth, 1 / (mindepth D), finer.
+    """
     from nassd.training.config import config_from_dict
     from nassd.models import NASModel
 
-    config = config_from_dict(ckpt["config"], f"{path}: config")
+    config_dict = ckpt["config"]
+    if num_planes is not None:
+        config_dict = {**config_dict, "model": {**config_dict["model"], "num_planes": num_planes}}
+    config = config_from_dict(config_dict, f"{path}: config")
     model = NASModel.build(**config.model.build_kwargs(), ops=ops,
                            checkpoint=checkpoint_activations)
     try:
