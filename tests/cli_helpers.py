@@ -35,6 +35,16 @@ def depth_in_millimetres(data_dir: Path, out: Path) -> Path:
     return out
 
 
+def train_tiny_model(root: Path, steps: int) -> tuple[Path, Path]:
+    """Tiny data in ROOT/data and ``nassd train`` of the tiny model on it for STEPS steps, a
+    checkpoint each step, the last kept, in ROOT/run: (data dir, the last step's checkpoint)."""
+    data_dir = write_tiny_data(root / "data")
+    config = write_tiny_config(root / "tiny.yaml", data_dir, root / "run")
+    assert run_cli("train", "--config", config, "--steps", steps, "--ckpt-every", 1,
+                   "--keep-last", 1, "--no-progress") == 0
+    return data_dir, root / "run" / "checkpoints" / f"step_{steps:08d}.pt"
+
+
 def write_tiny_config(path: Path, data_dir: Path, out_dir: Path, **top) -> Path:
     """A YAML config of the tiny model on ``data_dir`` (reference ops, on the CPU, where runs repeat exactly)."""
     config = {"model": TINY_MODEL,

@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from cli_helpers import (SIZE, depth_in_millimetres, run_cli, write_tiny_config,
-                         write_tiny_data)
+from cli_helpers import (SIZE, depth_in_millimetres, run_cli, train_tiny_model,
+                         write_tiny_config)
 from nassd.data import read_scene
 from nassd.data.geometry import relative_pose
 
@@ -14,15 +14,12 @@ from nassd.data.geometry import relative_pose
 def trained(tmp_path_factory):
     """A tiny model trained for two steps through ``nassd train``: (data dir, checkpoint)."""
     root = tmp_path_factory.mktemp("cli")
-    data_dir = write_tiny_data(root / "data")
-    config = write_tiny_config(root / "tiny.yaml", data_dir, root / "run")
-    assert run_cli("train", "--config", config, "--steps", 2, "--ckpt-every", 1,
-                   "--keep-last", 1, "--no-progress") == 0
+    data_dir, checkpoint = train_tiny_model(root, steps=2)
     run = root / "run"
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["best.pt",
                                                                         "step_00000002.pt"]
     assert (run / "config.yaml").is_file() and (run / "train_log.csv").is_file()
-    return data_dir, run / "checkpoints" / "step_00000002.pt"
+    return data_dir, checkpoint
 
 
 def test_synth_writes_a_dataset(tmp_path):

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from cli_helpers import SIZE, run_cli, write_tiny_config, write_tiny_data
+from cli_helpers import SIZE, run_cli, train_tiny_model
 from nassd.training.checkpoint import load_checkpoint, model_from_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -17,12 +17,7 @@ import with_planes  # noqa: E402
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny model after one step of ``nassd train``: (data dir, checkpoint)."""
-    root = tmp_path_factory.mktemp("planes")
-    data_dir = write_tiny_data(root / "data")
-    config = write_tiny_config(root / "tiny.yaml", data_dir, root / "run")
-    assert run_cli("train", "--config", config, "--steps", 1, "--ckpt-every", 1,
-                   "--keep-last", 1, "--no-progress") == 0
-    return data_dir, root / "run" / "checkpoints" / "step_00000001.pt"
+    return train_tiny_model(tmp_path_factory.mktemp("planes"), steps=1)
 
 
 def test_the_same_weights_sweep_the_planes_asked_for(trained):
