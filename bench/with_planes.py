@@ -10,12 +10,9 @@ MODEL; as a file it can be scored beside others (``bench/score_model.py --agains
 from __future__ import annotations
 
 import argparse
-import copy
-
-import torch
 
 from nassd.commands.options import planes_argument
-from nassd.training.checkpoint import load_checkpoint, save_atomic, state_checksum
+from nassd.training.checkpoint import load_checkpoint, save_checkpoint
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -24,12 +21,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out")
     parser.add_argument("planes", type=planes_argument)
     args = parser.parse_args(argv)
-    ckpt = copy.deepcopy(load_checkpoint(args.model))
+    ckpt = load_checkpoint(args.model)  # a dict of its own, read from the file
     was = ckpt["config"]["model"]["num_planes"]
     ckpt["config"]["model"]["num_planes"] = args.planes
-    ckpt.pop("checksum", None)
-    ckpt["checksum"] = state_checksum(ckpt)
-    save_atomic(ckpt, args.out)
+    save_checkpoint(ckpt, args.out)  # the checksum made again over the new config
     print(f"wrote {args.out}: {args.model} at {args.planes} planes (trained at {was})")
 
 

@@ -129,7 +129,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"\ntime per image and stage (median): {format_stage_times(model.stage_times())}")
     json_path, csv_path = write_report(args.out_dir, summaries, rows, {
         "checkpoint": str(checkpoint), "step": int(ckpt["step"]),
-        "num_planes": config.model.num_planes, "depth_range": list(depth_range), "protocol": args.protocol,
+        "num_planes": config.model.num_planes, "depth_range": list(depth_range),
+        "protocol": args.protocol,
         "depth_protocol": "sweep range" if args.max_depth is None and args.protocol != "dpsnet"
         else "dpsnet"})
     print(f"\nwrote {json_path} and {csv_path}")
